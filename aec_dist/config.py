@@ -1,0 +1,237 @@
+"""The one configuration of a run: every knob, its default and its one-line meaning.
+
+The command-line flags of every entry point are generated from this dataclass (the
+field's docstring is the flag's help), so nothing is kept twice. Values are checked
+when a Config is built, so a bad flag, config file or checkpoint fails at start-up
+with the field's name, never mid-run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import math
+import textwrap
+import tomllib
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range or of the wrong kind."""
+
+
+@dataclass(frozen=True)
+class Config:
+    # --- run ---
+    seed: int = 1
+    """Seed of everything random: weights, episodes, stimuli crops, exploration."""
+    episodes: int = 10_000
+    """Training episodes in total (over all workers); 0 runs until stopped."""
+    run_dir: str = "runs/default"
+    """Directory for logs, checkpoints and the gRPC token of this run."""
+
+    # --- simulator (SPEC §2-§4) ---
+    stimuli: str = ""
+    """Folder of images shown on the screen; empty uses the photos bundled with scikit-image."""
+    screen_distance_min: float = 0.5
+    """Nearest screen distance in metres."""
+    screen_distance_max: float = 5.0
+    """Farthest screen distance in metres."""
+    screen_speed_max: float = 4.0
+    """Largest screen angular speed in px/iteration."""
+    screen_width_deg: float = 50.0
+    """Angular width of the (square) screen; constant at every distance so textures never alias."""
+    pan_tilt_range_deg: float = 20.0
+    """Pan and tilt are clipped to +-this many degrees (paper: 10, too small for its own screen motion)."""
+    vergence_max_deg: float = 20.0
+    """Vergence is clipped to [0, this] degrees."""
+    episode_length: int = 10
+    """Iterations per episode."""
+    texture_size: int = 1024
+    """Side of the square screen texture in texels (well above the pixel footprint, see simulator docs)."""
+
+    # --- learning (SPEC §6-§7) ---
+    reward: Literal["new", "old"] = "new"
+    """Intrinsic reward: "new" = C*(l_t - l_t+1) (improvement), "old" = -C*l_t+1."""
+    reward_scale: float = 600.0
+    """Reward scaling factor C."""
+    epsilon: float = 0.05
+    """Exploration: probability of a uniformly random action, drawn per joint."""
+    ae_lr: float = 5e-4
+    """Adam learning rate of the autoencoders."""
+    critic_lr: float = 5e-4
+    """Adam learning rate of the critics."""
+    buffer_size: int = 1000
+    """Replay buffer capacity in transitions (per simulator worker)."""
+    batch_size: int = 200
+    """Transitions per update, sampled uniformly from the buffer."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Arithmetic of the autoencoder matrix products in updates (bf16 = autocast on CPU)."""
+    torch_threads: int = 1
+    """Torch intra-op threads per process (each Ray worker asks for one CPU)."""
+
+    # --- evaluation (SPEC §9) ---
+    eval_every: int = 500
+    """Run the SPEC §9 test error every this many episodes (0 = only at the end)."""
+    eval_distance: float = 2.0
+    """Screen distance of all evaluations, metres."""
+    eval_stimuli: int = 20
+    """Number of fixed test stimuli."""
+
+    # --- distributed (SPEC §8) ---
+    workers: int = 2
+    """Simulator worker actors, 1 CPU each."""
+    address: str = ""
+    """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one."""
+    max_staleness: int = 8
+    """Gradients computed on weights older than this many versions are dropped."""
+    checkpoint_every: int = 500
+    """Write a checkpoint every this many applied updates (and always at exit)."""
+    resume: str = ""
+    """Checkpoint file (or run directory) to continue from, with its versions and counters."""
+
+    # --- observability ---
+    grpc_address: str = "127.0.0.1:50051"
+    """host:port of the gRPC status service."""
+    grpc_token: str = ""
+    """Bearer token for control RPCs; empty generates one per run (saved 0600 in the run dir)."""
+    log_every: int = 10
+    """Print progress every this many seconds."""
+    tensorboard: bool = True
+    """Also write TensorBoard event files (the JSONL log is the source of truth)."""
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        positive = ["screen_distance_min", "screen_width_deg", "pan_tilt_range_deg",
+                    "vergence_max_deg", "episode_length", "ae_lr", "critic_lr",
+                    "buffer_size", "batch_size", "torch_threads", "eval_distance",
+                    "eval_stimuli", "workers", "checkpoint_every", "reward_scale",
+                    "log_every"]
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ["episodes", "screen_speed_max", "eval_every", "max_staleness"]:
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.screen_distance_max < self.screen_distance_min:
+            raise ConfigError(
+                f"screen_distance_max ({self.screen_distance_max}) must be >= "
+                f"screen_distance_min ({self.screen_distance_min})")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ConfigError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if not self.screen_width_deg < 120:
+            raise ConfigError(f"screen_width_deg must be < 120, got {self.screen_width_deg}")
+        if self.pan_tilt_range_deg > 80 or self.vergence_max_deg > 80:
+            raise ConfigError("pan_tilt_range_deg and vergence_max_deg must be <= 80")
+        if self.texture_size < 64 or self.texture_size > 4096:
+            raise ConfigError(f"texture_size must be in [64, 4096], got {self.texture_size}")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
+        host, sep, port = self.grpc_address.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+            raise ConfigError(f"grpc_address must be host:port, got {self.grpc_address!r}")
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> "Config":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"{source}: unknown field(s) {', '.join(unknown)}")
+        return cls(**values)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Config":
+        """Read a .json or .toml file of field values (unnamed fields keep defaults)."""
+        path = Path(path)
+        try:
+            text = path.read_bytes()
+        except OSError as e:
+            raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
+        try:
+            if path.suffix == ".toml":
+                values = tomllib.loads(text.decode())
+            else:
+                values = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise ConfigError(f"config file {path} is not valid {path.suffix or 'JSON'}: {e}") from e
+        if not isinstance(values, dict):
+            raise ConfigError(f"config file {path} must hold a table of field values")
+        return cls.from_dict(values, source=str(path))
+
+
+def _check_types(cfg: Config) -> None:
+    hints = typing.get_type_hints(Config)
+    for f in dataclasses.fields(cfg):
+        value, hint = getattr(cfg, f.name), hints[f.name]
+        if typing.get_origin(hint) is Literal:
+            if value not in typing.get_args(hint):
+                choices = ", ".join(map(repr, typing.get_args(hint)))
+                raise ConfigError(f"{f.name} must be one of {choices}, got {value!r}")
+            continue
+        ok = (isinstance(value, bool) if hint is bool
+              else isinstance(value, int) and not isinstance(value, bool) if hint is int
+              else isinstance(value, (int, float)) and not isinstance(value, bool) if hint is float
+              else isinstance(value, hint))
+        if not ok:
+            raise ConfigError(f"{f.name} must be {hint.__name__}, got {value!r}")
+        if hint is float and not math.isfinite(value):
+            raise ConfigError(f"{f.name} must be finite, got {value!r}")
+
+
+def field_docs(cls: type = Config) -> dict[str, str]:
+    """The one-line docstring under each field (attribute docstrings, read from source)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):
+            docs[node.target.id] = str(nxt.value.value).strip()
+    return docs
+
+
+def build_parser(prog: str, description: str, fields: list[str] | None = None) -> argparse.ArgumentParser:
+    """An argparse parser with one --flag per Config field (or per named field)."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="JSON or TOML file of field values; flags given here override it")
+    hints, docs = typing.get_type_hints(Config), field_docs()
+    for f in dataclasses.fields(Config):
+        if fields is not None and f.name not in fields:
+            continue
+        flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
+        kwargs: dict[str, Any] = dict(dest=f.name, default=argparse.SUPPRESS,
+                                      help=f"{docs.get(f.name, '')} (default: {f.default!r})")
+        if hint is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(hint) is Literal:
+            kwargs["choices"] = list(typing.get_args(hint))
+        else:
+            kwargs["type"] = hint
+            kwargs["metavar"] = hint.__name__.upper()
+        parser.add_argument(flag, **kwargs)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Config:
+    """File values, then flags on top; any bad value exits with the parser's usage error."""
+    values = {k: v for k, v in vars(args).items() if k in {f.name for f in dataclasses.fields(Config)}}
+    try:
+        base = Config.from_file(args.config) if args.config else Config()
+        return base.replace(**values)
+    except ConfigError as e:
+        parser.error(str(e))
+        raise  # unreachable: parser.error exits

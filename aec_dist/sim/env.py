@@ -1,0 +1,151 @@
+"""The binocular head as a Gymnasium environment (SPEC §2-§5, §9's controlled errors).
+
+The observation is what the agent sees: the parvo and magno stacks at both scales.
+The ground truth (vergence error in px, pan/tilt speed errors in px/iteration) is in
+`info["errors"]` and `env.errors()`, for tests and evaluation only. There is no
+extrinsic reward: the agent's reward is intrinsic, computed from its own encoders,
+so `step` returns 0.0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from aec_dist.config import Config
+from aec_dist.sim.head import ACTIONS, JOINTS, Head, fixation_vergence_px
+from aec_dist.sim.retina import SIDE, magno_stack, parvo_of_magno, retina_frame
+from aec_dist.sim.scene import Scene
+from aec_dist.sim.stimuli import StimulusSet, make_texture
+
+CONTROLLED_OPTIONS = {"stimulus", "distance", "pan_error", "tilt_error", "vergence_error"}
+
+
+def observation(magno: np.ndarray) -> dict[str, np.ndarray]:
+    parvo = parvo_of_magno(magno)
+    return {"parvo_fine": parvo[0], "parvo_coarse": parvo[1],
+            "magno_fine": magno[0], "magno_coarse": magno[1]}
+
+
+class BinocularHeadEnv(gym.Env):
+    """reset() starts an episode, step(action) moves the three joints one iteration.
+
+    action: MultiDiscrete([9, 9, 9]), indices into ACTIONS for (pan, tilt, vergence).
+    reset(options=...) sets controlled errors (SPEC §9): `stimulus` (test stimulus
+    index), `distance` (m), and one or more of `vergence_error` (px),
+    `pan_error`/`tilt_error` (px/iteration: eyes at rest, screen moving at -error).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: Config | None = None, stimuli: StimulusSet | None = None):
+        self.config = config or Config()
+        self.stimuli = stimuli if stimuli is not None else StimulusSet(self.config.stimuli)
+        self.head = Head(self.config.pan_tilt_range_deg, self.config.vergence_max_deg)
+        self.scene = Scene(self.config.screen_width_deg)
+        box = lambda c: gym.spaces.Box(0, 255, (c, SIDE, SIDE), np.uint8)  # noqa: E731
+        self.observation_space = gym.spaces.Dict(
+            parvo_fine=box(6), parvo_coarse=box(6), magno_fine=box(12), magno_coarse=box(12))
+        self.action_space = gym.spaces.MultiDiscrete([len(ACTIONS)] * len(JOINTS))
+        self.render_mode = "rgb_array"
+        self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
+        self.iteration = 0
+        self.distance = self.config.eval_distance
+        self.screen_speed = np.zeros(2)
+        self.stimulus_name = ""
+        self.images: tuple[np.ndarray, np.ndarray] | None = None
+
+    # --- episode ---
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng, cfg = self.np_random, self.config
+        options = dict(options or {})
+        unknown = set(options) - CONTROLLED_OPTIONS
+        if unknown:
+            raise ValueError(f"unknown reset option(s): {', '.join(sorted(unknown))}")
+        if options:
+            self._set_stimulus(options.get("stimulus", 0))
+            self.distance = float(options.get("distance", cfg.eval_distance))
+            if self.distance <= 0:
+                raise ValueError(f"distance must be > 0, got {self.distance}")
+            # Eyes at rest, screen moving at -error: the speed error is +error.
+            self.screen_speed = -np.array([float(options.get("pan_error", 0.0)),
+                                           float(options.get("tilt_error", 0.0))])
+            vergence = fixation_vergence_px(self.distance) + float(options.get("vergence_error", 0.0))
+        else:
+            crop, self.stimulus_name = self.stimuli.random_crop(rng)
+            self.scene.set_texture(make_texture(crop, self.scene.footprint_px, cfg.texture_size))
+            self.distance = float(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
+            speed = rng.uniform(0.0, cfg.screen_speed_max)
+            direction = rng.uniform(0.0, 2 * math.pi)
+            self.screen_speed = speed * np.array([math.cos(direction), math.sin(direction)])
+            # The initial vergence fixates an independent random distance.
+            vergence = fixation_vergence_px(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
+        self.head.reset(vergence)
+        self.iteration = 0
+        # Two frames before the first decision: the screen starts straight ahead and
+        # makes one move while the eyes rest, so the first magno input shows motion.
+        self.scene.set_screen(0.0, 0.0)
+        previous = self._look()
+        self._current = self._advance_screen_and_look()
+        self._magno = magno_stack(previous, self._current)
+        return observation(self._magno), self._info()
+
+    def step(self, action):
+        action = np.asarray(action)
+        if action.shape != (len(JOINTS),) or not self.action_space.contains(action.astype(np.int64)):
+            raise ValueError(f"action must be 3 indices in [0, {len(ACTIONS) - 1}], got {action!r}")
+        self.head.apply(action)
+        self.iteration += 1
+        previous, self._current = self._current, self._advance_screen_and_look()
+        self._magno = magno_stack(previous, self._current)
+        truncated = self.iteration >= self.config.episode_length
+        return observation(self._magno), 0.0, False, truncated, self._info()
+
+    # --- ground truth (never part of the observation) ---
+    def errors(self) -> dict[str, float]:
+        s = self.head.state
+        return {"pan": s.pan_speed - float(self.screen_speed[0]),
+                "tilt": s.tilt_speed - float(self.screen_speed[1]),
+                "vergence": s.vergence - fixation_vergence_px(self.distance)}
+
+    def magno(self) -> np.ndarray:
+        """The current magno stack (2 scales, 12, 32, 32) uint8: the replay's compact form."""
+        return self._magno
+
+    def render(self) -> np.ndarray:
+        """Both eyes' 96x96 images side by side (left | right)."""
+        assert self.images is not None, "call reset() first"
+        return np.concatenate(self.images, axis=1)
+
+    def close(self) -> None:
+        self.scene.close()
+
+    # --- internals ---
+    def _info(self) -> dict[str, Any]:
+        return {"errors": self.errors(), "stimulus": self.stimulus_name, "distance": self.distance,
+                "screen_speed": self.screen_speed.tolist(), "iteration": self.iteration}
+
+    def _set_stimulus(self, k: int) -> None:
+        k = int(k)
+        if not 0 <= k < self.config.eval_stimuli:
+            raise ValueError(f"stimulus must be in [0, {self.config.eval_stimuli}), got {k}")
+        if k not in self._test_textures:
+            crop, name = self.stimuli.test_crop(k)
+            texture = make_texture(crop, self.scene.footprint_px, self.config.texture_size)
+            self._test_textures[k] = (texture, f"test{k}:{name}")
+        texture, self.stimulus_name = self._test_textures[k]
+        self.scene.set_texture(texture, key=("test", k))
+
+    def _advance_screen_and_look(self) -> np.ndarray:
+        # Frame t shows the screen after t + 1 moves (frame -1 is the start, straight ahead).
+        moves = self.iteration + 1
+        self.scene.set_screen(self.screen_speed[0] * moves, self.screen_speed[1] * moves)
+        return self._look()
+
+    def _look(self) -> np.ndarray:
+        self.images = self.scene.render(self.head.state, self.distance)
+        return retina_frame(*self.images)

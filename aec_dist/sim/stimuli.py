@@ -1,0 +1,130 @@
+"""Images shown on the screen: loading, random crops, the fixed test set, and the
+texture prefilter that keeps TinyRenderer's nearest-neighbour sampling from aliasing.
+
+Nothing is downloaded: the built-in set is the colour photos inside scikit-image's wheel.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+BUILTIN_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "ihc.png", "motorcycle_left.png", "rocket.jpg")
+"""scikit-image's colour photos with texture everywhere. Left out: hubble_deep_field and
+retina (mostly black: a crop there carries no disparity or motion), motorcycle_right
+(the same scene as motorcycle_left)."""
+TEST_SEED = 20_21
+"""Seed of the fixed test crops: independent of the run seed, so every run is tested alike."""
+MIN_SIDE = 64
+
+
+class StimulusError(ValueError):
+    """The stimulus folder or one of its files cannot be used."""
+
+
+def _read_image(path: Path) -> np.ndarray:
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:
+        raise StimulusError(f"{path}: not readable ({e.strerror})") from e
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise StimulusError(f"{path}: not an image (cannot be decoded)")
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    else:
+        image = cv2.cvtColor(image[:, :, :3], cv2.COLOR_BGR2RGB)
+    if image.dtype != np.uint8:  # 16-bit photos: keep the top 8 bits
+        image = (image / (np.iinfo(image.dtype).max / 255.0)).round().astype(np.uint8)
+    if min(image.shape[:2]) < MIN_SIDE:
+        raise StimulusError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, "
+                            f"smaller than {MIN_SIDE} px on a side")
+    return np.ascontiguousarray(image)
+
+
+class StimulusSet:
+    """The screen's images. Every file is checked at construction, not mid-run."""
+
+    def __init__(self, folder: str = ""):
+        if folder:
+            root = Path(folder)
+            if not root.is_dir():
+                raise StimulusError(f"stimulus folder {folder!r} does not exist or is not a folder")
+            try:
+                files = sorted(p for p in root.rglob("*")
+                               if not p.is_dir() and not any(part.startswith(".") for part in p.relative_to(root).parts))
+            except OSError as e:
+                raise StimulusError(f"stimulus folder {folder!r} cannot be read: {e.strerror}") from e
+            if not files:
+                raise StimulusError(f"stimulus folder {folder!r} holds no images")
+            for path in files:
+                _read_image(path)  # decodes once: a bad file fails now, not mid-run
+            self.names = [str(p.relative_to(root)) for p in files]
+            self._paths: list[Path] | None = files
+            self._arrays: list[np.ndarray] = []
+        else:
+            import skimage.data  # the photos are files inside the installed wheel
+
+            root = Path(skimage.data.__file__).parent
+            self.names = [n.rsplit(".", 1)[0] for n in BUILTIN_PHOTOS]
+            self._paths = None
+            self._arrays = [_read_image(root / n) for n in BUILTIN_PHOTOS]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def image(self, index: int) -> np.ndarray:
+        if self._paths is None:
+            return self._arrays[index]
+        return _cached_read(self._paths[index])
+
+    def random_crop(self, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+        """A square crop of a random image, 50-100 % of its short side, randomly flipped."""
+        index = int(rng.integers(len(self)))
+        return _crop(self.image(index), rng), self.names[index]
+
+    def test_crop(self, k: int) -> tuple[np.ndarray, str]:
+        """Test stimulus k: the same crop for every run (images taken in turn)."""
+        index = k % len(self)
+        return _crop(self.image(index), np.random.default_rng([TEST_SEED, k])), self.names[index]
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_read(path: Path) -> np.ndarray:
+    return _read_image(path)
+
+
+def _crop(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    h, w = image.shape[:2]
+    side = int(rng.integers(min(h, w) // 2, min(h, w) + 1))
+    y, x = int(rng.integers(h - side + 1)), int(rng.integers(w - side + 1))
+    crop = image[y:y + side, x:x + side]
+    if rng.random() < 0.5:
+        crop = crop[:, ::-1]
+    if rng.random() < 0.5:
+        crop = crop[::-1]
+    return np.ascontiguousarray(crop)
+
+
+def make_texture(crop: np.ndarray, footprint_px: float, size: int) -> np.ndarray:
+    """Prefilter a crop into a texture of size x size texels.
+
+    footprint_px: how many eye pixels the screen spans. The crop is resampled to 2
+    samples per pixel, band-limited with a Gaussian of sigma 0.5 px, then upsampled far
+    above the footprint. Nearest-neighbour sampling of the result is then a good point
+    sample of a ~1 px band-limited image, so a sub-pixel eye movement moves the image
+    smoothly. (Prefiltering at exactly one texel per pixel makes sharpness depend on
+    the sub-pixel phase, which the autoencoders then mistake for disparity: NOTES.)
+    """
+    samples = max(8, int(round(2 * footprint_px)))
+    side = crop.shape[0]
+    interp = cv2.INTER_AREA if side > samples else cv2.INTER_CUBIC
+    band = cv2.resize(crop, (samples, samples), interpolation=interp)
+    band = cv2.GaussianBlur(band, (0, 0), sigmaX=1.0, borderType=cv2.BORDER_REFLECT)
+    # uint8 in, uint8 out: cv2 rounds and saturates, ~10x faster than float arrays.
+    return cv2.resize(band, (size, size), interpolation=cv2.INTER_CUBIC)

@@ -1,0 +1,86 @@
+"""Stimuli: bundled photos, user folders, fixed test crops, and bad input at start-up."""
+
+import cv2
+import numpy as np
+import pytest
+
+from aec_dist.config import Config, ConfigError
+from aec_dist.sim import BinocularHeadEnv
+from aec_dist.sim.stimuli import StimulusError, StimulusSet, make_texture
+
+
+def test_builtin_photos_are_colour_and_local(stimuli):
+    assert len(stimuli) >= 6
+    for i in range(len(stimuli)):
+        image = stimuli.image(i)
+        assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+        assert image.std(axis=(0, 1)).min() > 10  # textured, not blank
+
+
+def test_test_crops_are_fixed_and_training_crops_vary(stimuli):
+    other = StimulusSet()
+    for k in range(20):
+        a, name_a = stimuli.test_crop(k)
+        b, name_b = other.test_crop(k)
+        np.testing.assert_array_equal(a, b)
+        assert name_a == name_b
+    rng = np.random.default_rng(0)
+    crops = [stimuli.random_crop(rng)[0] for _ in range(5)]
+    assert len({c.shape for c in crops}) > 1
+
+
+def test_texture_prefilter_band_limits(stimuli):
+    crop, _ = stimuli.test_crop(0)
+    texture = make_texture(crop, footprint_px=190, size=1024)
+    assert texture.shape == (1024, 1024, 3) and texture.dtype == np.uint8
+    # No energy above ~1 cycle per pixel: at 1024/190 texels per pixel the texture is
+    # smooth at the texel scale (neighbouring texels differ little).
+    assert np.abs(np.diff(texture.astype(float), axis=1)).mean() < 3.0
+
+
+def test_user_folder(tmp_path):
+    image = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    (tmp_path / "sub").mkdir()
+    cv2.imwrite(str(tmp_path / "sub" / "b.jpg"), image[:, :, 0])  # grey becomes RGB
+    s = StimulusSet(str(tmp_path))
+    assert s.names == ["a.png", "sub/b.jpg"]
+    assert s.image(1).shape == (120, 160, 3)
+    env = BinocularHeadEnv(Config(stimuli=str(tmp_path)))
+    env.reset(seed=0)
+    env.close()
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "not_image", "tiny", "unreadable"])
+def test_bad_stimulus_folder_fails_at_start(tmp_path, case):
+    folder = tmp_path / "imgs"
+    if case != "missing":
+        folder.mkdir()
+    if case == "not_image":
+        cv2.imwrite(str(folder / "ok.png"), np.zeros((100, 100, 3), np.uint8))
+        (folder / "notes.png").write_text("this is not an image")
+    if case == "tiny":
+        cv2.imwrite(str(folder / "small.png"), np.zeros((20, 20, 3), np.uint8))
+    if case == "unreadable":  # a link to nothing (a mode-000 file is readable by root)
+        cv2.imwrite(str(folder / "x.png"), np.zeros((100, 100, 3), np.uint8))
+        (folder / "y.png").symlink_to(folder / "gone.png")
+    message = {"missing": "does not exist", "empty": "holds no images", "not_image": "notes.png: not an image",
+               "tiny": "smaller than", "unreadable": "not readable"}[case]
+    with pytest.raises(StimulusError, match=message):
+        BinocularHeadEnv(Config(stimuli=str(folder)))
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("screen_distance_min", -1.0, "screen_distance_min must be > 0"),
+    ("screen_distance_max", 0.2, "screen_distance_max"),
+    ("epsilon", 1.5, "epsilon must be in"),
+    ("reward", "older", "reward must be one of"),
+    ("episode_length", 0, "episode_length must be > 0"),
+    ("batch_size", 2000, "batch_size"),
+    ("texture_size", 10, "texture_size"),
+    ("seed", 1.5, "seed must be int"),
+    ("grpc_address", "nope", "grpc_address must be host:port"),
+])
+def test_out_of_range_configuration(field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        Config(**{field: value})

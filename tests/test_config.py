@@ -1,0 +1,64 @@
+"""The one configuration dataclass: docs, generated flags, files, validation."""
+
+import dataclasses
+import json
+
+import pytest
+
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs
+
+
+def parse(argv):
+    parser = build_parser("t", "test")
+    return config_from_args(parser.parse_args(argv), parser)
+
+
+def test_every_field_has_a_one_line_docstring_and_a_flag():
+    docs = field_docs()
+    parser = build_parser("t", "test")
+    flags = {a.dest for a in parser._actions}
+    for f in dataclasses.fields(Config):
+        assert docs.get(f.name), f"{f.name} has no docstring"
+        assert "\n" not in docs[f.name]
+        assert f.name in flags
+
+
+def test_flags_override_defaults_and_types_are_parsed():
+    cfg = parse(["--workers", "3", "--reward", "old", "--epsilon", "0.1", "--no-tensorboard"])
+    assert (cfg.workers, cfg.reward, cfg.epsilon, cfg.tensorboard) == (3, "old", 0.1, False)
+    assert parse([]) == Config()
+
+
+def test_config_file_then_flags(tmp_path):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"workers": 4, "seed": 9}))
+    cfg = parse(["--config", str(path), "--seed", "5"])
+    assert (cfg.workers, cfg.seed) == (4, 5)
+    toml = tmp_path / "c.toml"
+    toml.write_text('reward = "old"\nepisodes = 20\n')
+    assert Config.from_file(toml).episodes == 20
+
+
+@pytest.mark.parametrize("content,message", [
+    ('{"wokers": 2}', "unknown field"),
+    ("{not json", "not valid"),
+    ('{"workers": 0}', "workers must be > 0"),
+    ('[1, 2]', "table of field values"),
+])
+def test_bad_config_file(tmp_path, content, message):
+    path = tmp_path / "c.json"
+    path.write_text(content)
+    with pytest.raises(ConfigError, match=message):
+        Config.from_file(path)
+
+
+def test_bad_flags_exit_with_a_clear_message(capsys):
+    with pytest.raises(SystemExit) as e:
+        parse(["--workers", "-1"])
+    assert e.value.code == 2
+    assert "workers must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse(["--reward", "bad"])
+    with pytest.raises(SystemExit):
+        parse(["--config", "/does/not/exist.json"])
+    assert "cannot read config file" in capsys.readouterr().err
