@@ -1,0 +1,128 @@
+"""Checkpoints: weights + Adam state + counters + config, written atomically, loaded with
+validation. A corrupt, truncated or mismatched file is a CheckpointError naming why.
+
+Format: a torch zip file (loaded with weights_only=True, so loading runs no pickled
+code) holding tensors and plain values, plus a SHA-256 of the tensors' bytes, checked
+on load (torch's zip reader does not check its records' contents).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from aec_dist.config import Config, ConfigError
+
+FORMAT = "aec_dist-checkpoint"
+FORMAT_VERSION = 1
+FILE_NAME = "checkpoint.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used."""
+
+
+@dataclass
+class Checkpoint:
+    config: Config
+    version: int
+    """Weight version: the number of updates applied."""
+    weights: np.ndarray
+    """Flat float32 parameters in the layout order."""
+    adam: dict[str, Any]
+    """Adam.state_dict(): step, exp_avg, exp_avg_sq."""
+    layout: list[tuple[str, tuple[int, ...]]]
+    counters: dict[str, int] = field(default_factory=dict)
+    """episodes, updates_applied, updates_dropped, ... (whatever the trainer counts)."""
+
+
+def _digest(tensors: list[torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for t in tensors:
+        h.update(t.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save(ckpt: Checkpoint, path: str | Path) -> Path:
+    """Write to a temporary file in the same folder, fsync, then rename over `path`:
+    a crash mid-write leaves the previous checkpoint intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    weights = torch.from_numpy(np.ascontiguousarray(ckpt.weights, dtype=np.float32))
+    m, v = ckpt.adam["exp_avg"], ckpt.adam["exp_avg_sq"]
+    payload = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "config": ckpt.config.to_dict(), "version": int(ckpt.version),
+        "weights": weights, "adam_step": int(ckpt.adam["step"]), "adam_exp_avg": m, "adam_exp_avg_sq": v,
+        "layout": [[name, list(shape)] for name, shape in ckpt.layout],
+        "counters": {k: int(v) for k, v in ckpt.counters.items()},
+        "sha256": _digest([weights, m, v]),
+    }
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buffer.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def resolve(path: str | Path) -> Path:
+    """A checkpoint file, or a run directory holding one."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / FILE_NAME
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    return path
+
+
+def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | None = None) -> Checkpoint:
+    path = resolve(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several kinds for truncated/garbled zips
+        raise CheckpointError(f"{path} is not a readable checkpoint (corrupt or truncated): {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an aec_dist checkpoint")
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path} has format version {payload.get('format_version')}, "
+                              f"this aec_dist reads {FORMAT_VERSION}")
+    try:
+        weights, m, v = payload["weights"], payload["adam_exp_avg"], payload["adam_exp_avg_sq"]
+        layout = [(str(name), tuple(int(s) for s in shape)) for name, shape in payload["layout"]]
+        version, step, counters = int(payload["version"]), int(payload["adam_step"]), dict(payload["counters"])
+        digest = payload["sha256"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path} is missing or has malformed fields: {e}") from e
+    if _digest([weights, m, v]) != digest:
+        raise CheckpointError(f"{path} is corrupt: its tensors do not match their checksum")
+    n = sum(int(np.prod(s)) for _, s in layout)
+    if weights.dtype != torch.float32 or weights.shape != (n,) or m.shape != (n,) or v.shape != (n,):
+        raise CheckpointError(f"{path}: tensor shapes do not match its layout ({n} parameters)")
+    if expected_layout is not None and layout != list(expected_layout):
+        raise CheckpointError(f"{path} was written by a different network "
+                              f"({len(layout)} tensors, {n} parameters) than this one")
+    if not torch.isfinite(weights).all():
+        raise CheckpointError(f"{path} holds non-finite weights")
+    try:
+        config = Config.from_dict(payload["config"], source=str(path))
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"{path} has an invalid config: {e}") from e
+    return Checkpoint(config=config, version=version, weights=weights.numpy().copy(),
+                      adam={"step": step, "exp_avg": m, "exp_avg_sq": v}, layout=layout,
+                      counters={k: int(c) for k, c in counters.items()})

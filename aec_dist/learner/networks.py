@@ -1,0 +1,114 @@
+"""The networks of SPEC §6: four patch-wise autoencoders and three critics (pure torch).
+
+A patch-wise autoencoder is a conv 8x8 stride 4 followed by 1x1 convs: the same small
+fully-connected network applied to each 8x8 patch of a 7x7 grid. It is written here as
+exactly that, matrix products on the patch matrix (one GEMM per layer for the whole
+batch), which is the same function as the convs (tested) and faster on a CPU.
+
+All parameters live in one flat float32 vector in a fixed order (autoencoders first,
+then critics), so weights and gradients move between processes as one array.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+PATCH, STRIDE, GRID = 8, 4, 7
+SLOPE = 0.2
+PATHWAYS = ("parvo", "magno")
+SCALES = ("fine", "coarse")
+CHANNELS = {"parvo": 6, "magno": 12}
+HIDDEN = {"parvo": 96, "magno": 192}
+CODE = {"parvo": 24, "magno": 48}
+CRITIC_PATHWAY = {"pan": "magno", "tilt": "magno", "vergence": "parvo"}
+CRITIC_FILTERS = {"pan": 64, "tilt": 64, "vergence": 32}
+N_ACTIONS = 9
+
+
+def to_unit_range(images: torch.Tensor) -> torch.Tensor:
+    """uint8 [0, 255] -> float32 [-1, 1]."""
+    return images.to(torch.float32).mul_(1 / 127.5).sub_(1.0)
+
+
+def patches(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, 32, 32) -> (B, 49, C*64): the 8x8 stride-4 patches, flattened as (C, 8, 8)."""
+    b, c = x.shape[:2]
+    u = x.unfold(2, PATCH, STRIDE).unfold(3, PATCH, STRIDE)  # (B, C, 7, 7, 8, 8)
+    return u.permute(0, 2, 3, 1, 4, 5).reshape(b, GRID * GRID, c * PATCH * PATCH)
+
+
+class PatchAutoencoder(nn.Module):
+    """Encoder: 8x8xC -> hidden -> code (LeakyReLU); decoder: code -> 8x8xC (linear)."""
+
+    def __init__(self, channels: int, hidden: int, code: int):
+        super().__init__()
+        k = channels * PATCH * PATCH
+        self.enc1 = nn.Linear(k, hidden)  # = conv hidden filters 8x8 stride 4
+        self.enc2 = nn.Linear(hidden, code)  # = conv code filters 1x1
+        self.dec = nn.Linear(code, k)  # = conv 8*8*C filters 1x1, linear
+
+    def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """p: (..., C*64) patches -> (code, reconstruction)."""
+        code = F.leaky_relu(self.enc2(F.leaky_relu(self.enc1(p), SLOPE)), SLOPE)
+        return code, self.dec(code)
+
+
+class Critic(nn.Module):
+    """Per scale: conv 2x2 -> max-pool 2x2 -> flatten; both scales -> FC 200 -> FC 9."""
+
+    def __init__(self, code: int, filters: int):
+        super().__init__()
+        self.conv = nn.ModuleList([nn.Conv2d(code, filters, 2) for _ in SCALES])
+        self.fc1 = nn.Linear(len(SCALES) * filters * 3 * 3, 200)
+        self.fc2 = nn.Linear(200, N_ACTIONS)
+
+    def forward(self, codes: list[torch.Tensor]) -> torch.Tensor:
+        """codes: per scale (B, 49, code) -> Q-values (B, 9)."""
+        flat = []
+        for conv, c in zip(self.conv, codes):
+            grid = c.reshape(c.shape[0], GRID, GRID, -1).permute(0, 3, 1, 2)  # (B, code, 7, 7)
+            flat.append(F.max_pool2d(F.leaky_relu(conv(grid), SLOPE), 2).flatten(1))
+        return self.fc2(F.leaky_relu(self.fc1(torch.cat(flat, dim=1)), SLOPE))
+
+
+class AECNet(nn.Module):
+    """Autoencoders `ae[pathway_scale]` and critics `critic[joint]`."""
+
+    def __init__(self):
+        super().__init__()
+        self.ae = nn.ModuleDict({f"{p}_{s}": PatchAutoencoder(CHANNELS[p], HIDDEN[p], CODE[p])
+                                 for p in PATHWAYS for s in SCALES})
+        self.critic = nn.ModuleDict({j: Critic(CODE[CRITIC_PATHWAY[j]], CRITIC_FILTERS[j])
+                                     for j in ("pan", "tilt", "vergence")})
+        self.layout = [(name, tuple(p.shape)) for name, p in self.named_parameters()]
+        sizes = [p.numel() for p in self.parameters()]
+        self.n_params = sum(sizes)
+        self.n_ae_params = sum(p.numel() for p in self.ae.parameters())
+
+    def get_flat(self) -> np.ndarray:
+        return torch.nn.utils.parameters_to_vector(self.parameters()).detach().numpy().copy()
+
+    def set_flat(self, flat: np.ndarray) -> None:
+        if flat.shape != (self.n_params,) or flat.dtype != np.float32:
+            raise ValueError(f"weights must be float32 of shape ({self.n_params},), got {flat.dtype} {flat.shape}")
+        with torch.no_grad():
+            torch.nn.utils.vector_to_parameters(torch.from_numpy(flat), self.parameters())
+
+
+@dataclass
+class Weights:
+    """All parameters as one float32 vector, and the version that produced them."""
+
+    version: int
+    flat: np.ndarray
+
+
+def init_weights(seed: int) -> tuple[AECNet, Weights]:
+    torch.manual_seed(seed)
+    net = AECNet()
+    return net, Weights(version=0, flat=net.get_flat())

@@ -1,0 +1,125 @@
+"""The single-process trainer (no Ray): play an episode, store it, one update, repeat.
+
+It is the reference the distributed trainer is measured and checked against, and what
+tests train with. Same seed, same config: the same weights, bit for bit (one process,
+deterministic torch CPU kernels at a fixed thread count).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from aec_dist.config import Config
+from aec_dist.learner import checkpoint
+from aec_dist.learner.agent import Agent, play_episode
+from aec_dist.learner.evaluation import test_error
+from aec_dist.learner.networks import init_weights
+from aec_dist.learner.replay import ReplayBuffer
+from aec_dist.learner.update import Adam, compute_gradients
+from aec_dist.logs import Logger
+from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.head import JOINTS
+
+
+class Trainer:
+    def __init__(self, config: Config, logger: Logger | None = None):
+        torch.set_num_threads(config.torch_threads)
+        self.config = config
+        self.logger = logger
+        self.net, weights = init_weights(config.seed)
+        self.flat = weights.flat
+        self.version = 0
+        self.episodes = 0
+        self.adam = Adam(self.net.n_params, self.net.n_ae_params, config.ae_lr, config.critic_lr)
+        self.buffer = ReplayBuffer(config.buffer_size)
+        self.rng = np.random.default_rng(config.seed)
+        self.env = BinocularHeadEnv(config)
+        self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli)
+        self.agent = Agent(self.net, config.precision)
+        self.last_test: dict | None = None
+
+    def train_episode(self) -> dict[str, float]:
+        """One episode, its transitions into the buffer, one update on one batch."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
+                               reward_scale=cfg.reward_scale, seed=int(self.rng.integers(2**31)))
+        self.buffer.add(episode.magno, episode.actions, episode.rewards)
+        t1 = time.perf_counter()
+        batch = self.buffer.sample(self.rng, cfg.batch_size)
+        grad, metrics = compute_gradients(self.net, batch, cfg.precision)
+        self.adam.step(self.flat, grad)
+        self.net.set_flat(self.flat)
+        self.version += 1
+        self.episodes += 1
+        t2 = time.perf_counter()
+        metrics.update(episode.summary())
+        metrics.update({"perf/episode_s": t1 - t0, "perf/update_s": t2 - t1})
+        return metrics
+
+    def evaluate(self, progress: Callable[[int, int], None] | None = None) -> dict:
+        cfg = self.config
+        self.last_test = test_error(self.eval_env, self.agent, n_stimuli=cfg.eval_stimuli,
+                                    distance=cfg.eval_distance, progress=progress)
+        self.last_test["episode"] = self.episodes
+        return self.last_test
+
+    def run(self, episodes: int | None = None, progress: bool = True) -> dict | None:
+        """Train until `episodes` (default: config.episodes), testing every eval_every
+        episodes and at the end. Returns the last test result."""
+        cfg = self.config
+        total = cfg.episodes if episodes is None else episodes
+        start, last_print = time.perf_counter(), 0.0
+        self._log_test()
+        while self.episodes < total:
+            metrics = self.train_episode()
+            if self.logger:
+                self.logger.write(metrics, self.episodes)
+            if cfg.eval_every and self.episodes % cfg.eval_every == 0 and self.episodes < total:
+                self._log_test()
+            now = time.perf_counter()
+            if progress and now - last_print >= cfg.log_every:
+                last_print = now
+                rate = self.episodes / (now - start)
+                test = self.last_test or {}
+                print(f"episode {self.episodes}/{total}  {rate:.2f} episodes/s  "
+                      f"ae parvo {metrics['losses/ae_parvo']:.4f} magno {metrics['losses/ae_magno']:.4f}  "
+                      f"test@{test.get('episode', '-')} " + " ".join(f"{j} {test.get(j, float('nan')):.2f}" for j in JOINTS),
+                      flush=True)
+        if total:
+            self._log_test()
+        return self.last_test
+
+    def _log_test(self) -> None:
+        t = time.perf_counter()
+        test = self.evaluate()
+        values = {f"errors/test_{j}": test[j] for j in JOINTS}
+        values["perf/eval_s"] = time.perf_counter() - t
+        if self.logger:
+            self.logger.write(values, self.episodes)
+
+    # --- checkpoints ---
+    def checkpoint(self) -> checkpoint.Checkpoint:
+        return checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
+                                     adam=self.adam.state_dict(), layout=self.net.layout,
+                                     counters={"episodes": self.episodes})
+
+    def save(self, path: str | Path) -> Path:
+        return checkpoint.save(self.checkpoint(), path)
+
+    def restore(self, ckpt: checkpoint.Checkpoint) -> None:
+        """Weights, Adam state and counters (the replay buffer and RNG start afresh)."""
+        self.flat = ckpt.weights.copy()
+        self.net.set_flat(self.flat)
+        self.adam.load_state_dict(ckpt.adam)
+        self.version = ckpt.version
+        self.episodes = ckpt.counters.get("episodes", 0)
+
+    def close(self) -> None:
+        self.env.close()
+        self.eval_env.close()

@@ -1,0 +1,86 @@
+"""Loggers behind one interface: `write(values, step)`.
+
+JSONL in the run directory is the source of truth (one object per line, with the
+step and wall time); TensorBoard event files are a view of the same numbers, tags
+grouped by prefix (`losses/...`, `errors/...`, `perf/...`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Iterator, Protocol
+
+
+class Logger(Protocol):
+    def write(self, values: dict[str, Any], step: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class JsonlLogger:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("a", buffering=1)  # line-buffered: a crash loses no line
+
+    def write(self, values: dict[str, Any], step: int) -> None:
+        self._file.write(json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n")
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class TensorBoardLogger:
+    def __init__(self, log_dir: str | Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._writer = SummaryWriter(str(log_dir))
+
+    def write(self, values: dict[str, Any], step: int) -> None:
+        for tag, value in values.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and "/" in tag:
+                self._writer.add_scalar(tag, value, step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class MultiLogger:
+    def __init__(self, *loggers: Logger):
+        self.loggers = loggers
+
+    def write(self, values: dict[str, Any], step: int) -> None:
+        for logger in self.loggers:
+            logger.write(values, step)
+
+    def close(self) -> None:
+        for logger in self.loggers:
+            logger.close()
+
+
+def run_logger(run_dir: str | Path, tensorboard: bool = True, name: str = "metrics") -> MultiLogger:
+    run_dir = Path(run_dir)
+    loggers: list[Logger] = [JsonlLogger(run_dir / f"{name}.jsonl")]
+    if tensorboard:
+        loggers.append(TensorBoardLogger(run_dir / "tensorboard"))
+    return MultiLogger(*loggers)
+
+
+def read_jsonl(path: str | Path) -> Iterator[dict[str, Any]]:
+    """The records of a JSONL log; a torn last line (crash mid-write) is skipped."""
+    with Path(path).open() as f:
+        for line in f:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict):
+                yield record
+
+
+def finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)

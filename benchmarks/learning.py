@@ -1,0 +1,147 @@
+"""Learning benchmark: train from scratch with the single-process trainer, record the
+SPEC §9 test error over episodes, and when each joint gets (and stays) below 1.
+
+    python -m benchmarks.learning --reward new --seed 1 --episodes 10000 --torch-threads 2
+    python -m benchmarks.learning --compare benchmarks/results/learning/*.json
+
+Writes benchmarks/results/learning/<tag>-<reward>-s<seed>.json (the curves, downsampled
+training numbers, wall time, updates/s); the full per-episode log goes to
+runs/bench-<tag>-<reward>-s<seed>/metrics.jsonl. --compare prints a table of several
+runs (e.g. reward "new" against "old" on the same seeds) and draws their curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aec_dist.config import build_parser, config_from_args
+from aec_dist.learner.trainer import Trainer
+from aec_dist.logs import JsonlLogger, read_jsonl
+from aec_dist.sim.head import JOINTS
+from benchmarks.common import RESULTS, machine
+
+OUT = RESULTS / "learning"
+
+
+def first_staying_below(episodes: list[int], values: list[float], threshold: float = 1.0) -> int | None:
+    """The first evaluated episode from which every later test error is below threshold."""
+    result = None
+    for e, v in zip(episodes, values):
+        if v < threshold:
+            result = e if result is None else result
+        else:
+            result = None
+    return result
+
+
+def summarise(log: Path) -> dict:
+    records = list(read_jsonl(log))
+    tests = [r for r in records if "errors/test_pan" in r]
+    train = [r for r in records if "losses/ae_parvo" in r]
+    curve = {"episode": [r["step"] for r in tests]}
+    for j in JOINTS:
+        curve[j] = [r[f"errors/test_{j}"] for r in tests]
+    every = 50  # training numbers: mean over blocks of 50 episodes
+    keys = [k for k in train[0] if k.startswith(("errors/", "losses/", "rewards/"))] if train else []
+    blocks = [train[i:i + every] for i in range(0, len(train), every)]
+    train_curve = {"episode": [b[-1]["step"] for b in blocks]}
+    for k in keys:
+        train_curve[k] = [float(np.mean([r[k] for r in b])) for b in blocks]
+    below = {j: first_staying_below(curve["episode"], curve[j]) for j in JOINTS}
+    all_below = first_staying_below(curve["episode"], [max(v) for v in zip(*(curve[j] for j in JOINTS))])
+    return {"test_curve": curve, "train_curve": train_curve, "first_staying_below_1": below,
+            "all_joints_first_staying_below_1": all_below}
+
+
+def train(argv: list[str]) -> None:
+    parser = build_parser("python -m benchmarks.learning", "train and record the test-error curve",
+                          fields=["seed", "episodes", "reward", "precision", "torch_threads", "eval_every",
+                                  "stimuli"])
+    parser.add_argument("--tag", default="single", help="name prefix of the result files")
+    args = parser.parse_args(argv)
+    config = config_from_args(args, parser)
+    name = f"{args.tag}-{config.reward}-s{config.seed}"
+    run_dir = Path("runs") / f"bench-{name}"
+    log_path = run_dir / "metrics.jsonl"
+    log_path.unlink(missing_ok=True)
+    config = config.replace(run_dir=str(run_dir))
+    logger = JsonlLogger(log_path)
+    trainer = Trainer(config, logger)
+    start = time.perf_counter()
+    try:
+        trainer.run()
+    finally:
+        wall = time.perf_counter() - start
+        logger.close()
+        trainer.save(run_dir / "checkpoint.pt")
+        trainer.close()
+    summary = summarise(log_path)
+    records = [r for r in read_jsonl(log_path) if "perf/update_s" in r]
+    result = {"machine": machine(), "config": config.to_dict(), "episodes": trainer.episodes,
+              "wall_s": wall, "episodes_per_s": trainer.episodes / wall,
+              "update_s_mean": float(np.mean([r["perf/update_s"] for r in records])),
+              "play_s_mean": float(np.mean([r["perf/episode_s"] for r in records])),
+              "eval_s_total": float(sum(r.get("perf/eval_s", 0.0) for r in read_jsonl(log_path))),
+              **summary}
+    result["updates_per_s"] = trainer.version / wall
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{name}.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    print_table([result])
+    print("wrote", path)
+
+
+def print_table(results: list[dict]) -> None:
+    print(f"{'run':28s} {'episodes':>8s} {'wall':>8s} {'upd/s':>6s}  final test error (pan tilt vergence)"
+          f"   first staying < 1 (pan tilt vergence all)")
+    for r in results:
+        c = r["test_curve"]
+        b = r["first_staying_below_1"]
+        name = f"{r['config']['reward']} seed {r['config']['seed']} {r['config']['precision']}"
+        print(f"{name:28s} {r['episodes']:8d} {r['wall_s'] / 60:7.1f}m {r['updates_per_s']:6.2f}  "
+              f"{c['pan'][-1]:5.2f} {c['tilt'][-1]:5.2f} {c['vergence'][-1]:5.2f}"
+              f"{'':14s}{b['pan']!s:>6s} {b['tilt']!s:>6s} {b['vergence']!s:>6s} {r['all_joints_first_staying_below_1']!s:>6s}")
+
+
+def compare(paths: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = [json.loads(Path(p).read_text()) for p in paths]
+    print_table(results)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=True)
+    for r in results:
+        c, label = r["test_curve"], f"{r['config']['reward']} s{r['config']['seed']} {r['config']['precision']}"
+        for ax, j in zip(axes, JOINTS):
+            ax.plot(c["episode"], c[j], label=label)
+    for ax, j in zip(axes, JOINTS):
+        ax.axhline(1.0, color="k", lw=0.8, ls="--")
+        ax.set_title(f"{j} test error")
+        ax.set_xlabel("episode")
+        ax.set_ylabel("px/iteration" if j != "vergence" else "px")
+        ax.set_yscale("log")
+    axes[0].legend()
+    fig.tight_layout()
+    out = OUT / "comparison.png"
+    fig.savefig(out, dpi=90)
+    print("wrote", out)
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    if argv and argv[0] == "--compare":
+        compare(argv[1:])
+    else:
+        train(argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""Learning on real simulator images: the autoencoders learn, the reward has the right
+sign once they have, and with random weights the reconstruction ignores the errors."""
+
+import numpy as np
+import pytest
+import torch
+
+from aec_dist.learner.agent import Agent, reward
+from aec_dist.learner.evaluation import controlled_error_set
+from aec_dist.learner.networks import init_weights
+from aec_dist.learner.update import Adam, compute_gradients
+
+ERRORS = (-6.0, -3.0, -1.0, 0.0, 1.0, 3.0, 6.0)
+N_STIMULI = 5
+
+
+@pytest.fixture(scope="module")
+def trained(env):
+    """Autoencoders trained for 250 updates on real renders whose errors are mostly small
+    (as a calibrated head's would be): N(0, 1.5) on one joint at a time."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    magno = []
+    for _ in range(240):
+        joint = ["pan", "tilt", "vergence"][int(rng.integers(3))]
+        env.reset(options={"stimulus": int(rng.integers(20)),
+                           f"{joint}_error": float(np.clip(rng.normal(0, 1.5), -6, 6))})
+        magno.append(env.magno().copy())
+    magno = np.stack(magno)
+    net, weights = init_weights(0)
+    random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
+    adam, flat, curve = Adam(net.n_params, net.n_ae_params, 5e-4, 5e-4), weights.flat.copy(), []
+    zeros = np.zeros((48, 3))
+    for _ in range(250):
+        batch = {"magno": magno[rng.integers(0, len(magno), 48)], "actions": zeros.astype(np.int64),
+                 "rewards": zeros.astype(np.float32)}
+        grad, metrics = compute_gradients(net, batch)
+        adam.step(flat, grad)
+        net.set_flat(flat)
+        curve.append((metrics["losses/ae_parvo"], metrics["losses/ae_magno"]))
+    return net, np.array(curve), random_set
+
+
+def test_reconstruction_loss_falls_within_a_few_hundred_updates(trained):
+    _, curve, _ = trained
+    start, end = curve[:10].mean(axis=0), curve[-10:].mean(axis=0)
+    assert np.all(end < 0.3 * start), (start, end)
+
+
+def test_random_weights_reconstruction_is_flat(trained):
+    """Tolerance: the mean curve varies by less than 8 % of its level (measured: 0.3 % for
+    vergence, 3-5 % for pan and tilt, whose screen motion slightly changes the view)."""
+    _, _, random_set = trained
+    for joint in ("pan", "tilt", "vergence"):
+        mean = np.mean(random_set[joint]["recon"], axis=0)
+        assert (mean.max() - mean.min()) / mean.mean() < 0.08, (joint, mean)
+
+
+def test_trained_reconstruction_is_v_shaped(env, trained):
+    net, _, _ = trained
+    result = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
+    for joint in ("pan", "tilt", "vergence"):
+        mean = np.mean(result[joint]["recon"], axis=0)
+        zero = ERRORS.index(0.0)
+        assert mean.argmin() in (zero - 1, zero, zero + 1), (joint, mean)
+        assert np.all(np.diff(mean[zero:]) > 0) and np.all(np.diff(mean[:zero + 1]) < 0), (joint, mean)
+        assert mean[0] > 1.1 * mean[zero] and mean[-1] > 1.1 * mean[zero]
+
+
+@pytest.mark.parametrize("joint,pathway", [("vergence", "parvo"), ("pan", "magno"), ("tilt", "magno")])
+def test_new_reward_sign_follows_the_error(env, trained, joint, pathway):
+    """From error 3: action -2 (to 1) is rewarded, action +1 (to 4) is punished."""
+    agent = Agent(trained[0])
+    index = {"pan": 0, "tilt": 1, "vergence": 2}[joint]
+    toward, away = [], []
+    for k in range(N_STIMULI):
+        for action, out in ((1, toward), (6, away)):  # ACTIONS[1] = -2, ACTIONS[6] = +1
+            env.reset(options={"stimulus": k, f"{joint}_error": 3.0})
+            before = agent.look(env.magno()).loss[pathway]
+            a = np.full(3, 4)
+            a[index] = action
+            env.step(a)
+            assert env.errors()[joint] == pytest.approx(1.0 if action == 1 else 4.0)
+            out.append(reward("new", 600.0, before, agent.look(env.magno()).loss[pathway]))
+    assert np.mean(toward) > 0 and np.mean(away) < 0, (toward, away)
+    assert sum(r > 0 for r in toward) >= N_STIMULI - 1 and sum(r < 0 for r in away) >= N_STIMULI - 1

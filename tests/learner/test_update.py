@@ -1,0 +1,59 @@
+"""compute-then-apply equals autograd on the whole loss, and our Adam is torch's Adam."""
+
+import numpy as np
+import pytest
+import torch
+
+from aec_dist.learner.networks import init_weights
+from aec_dist.learner.update import Adam, compute_gradients, losses, total_loss
+from tests.learner.reference import reference_total_loss
+
+
+def random_batch(rng, n=16):
+    return {"magno": rng.integers(0, 256, (n, 2, 12, 32, 32), dtype=np.uint8),
+            "actions": rng.integers(0, 9, (n, 3)).astype(np.int64),
+            "rewards": rng.normal(scale=2.0, size=(n, 3)).astype(np.float32)}
+
+
+def test_gradients_equal_autograd_on_the_whole_loss():
+    rng = np.random.default_rng(0)
+    net, _ = init_weights(0)
+    batch = random_batch(rng)
+    grad, metrics = compute_gradients(net, batch)
+    net.zero_grad()
+    reference_total_loss(net, batch).backward()  # independent conv implementation
+    expected = torch.cat([p.grad.reshape(-1) for p in net.parameters()]).numpy()
+    # float32, different summation orders (GEMM vs conv): equal to float tolerance
+    np.testing.assert_allclose(grad, expected, rtol=2e-3, atol=2e-6)
+    assert metrics["losses/ae_magno"] == pytest.approx(
+        (metrics["losses/ae_magno_fine"] + metrics["losses/ae_magno_coarse"]) / 2)
+
+
+def test_critics_do_not_train_the_encoders():
+    rng = np.random.default_rng(1)
+    net, _ = init_weights(1)
+    parts = losses(net, random_batch(rng))
+    critic_only = sum(v for k, v in parts.items() if k.startswith("critic_"))
+    grads = torch.autograd.grad(critic_only, list(net.ae.parameters()), allow_unused=True)
+    assert all(g is None or torch.count_nonzero(g) == 0 for g in grads)
+    assert torch.isclose(total_loss(parts), parts["ae_parvo"] + parts["ae_magno"] + critic_only)
+
+
+def test_adam_is_torch_adam_bit_for_bit():
+    rng = np.random.default_rng(2)
+    net, weights = init_weights(2)
+    ours = Adam(net.n_params, net.n_ae_params, ae_lr=5e-4, critic_lr=1e-3)
+    flat = weights.flat.copy()
+    params = [p for p in net.parameters()]
+    n_ae = len(list(net.ae.parameters()))
+    reference = torch.optim.Adam([{"params": params[:n_ae], "lr": 5e-4}, {"params": params[n_ae:], "lr": 1e-3}],
+                                 foreach=False, fused=False)
+    for _ in range(5):
+        grad = rng.normal(size=net.n_params).astype(np.float32)
+        ours.step(flat, grad)
+        offset = 0
+        for p in params:
+            p.grad = torch.from_numpy(grad[offset:offset + p.numel()].reshape(p.shape).copy())
+            offset += p.numel()
+        reference.step()
+    np.testing.assert_array_equal(flat, net.get_flat())  # bit for bit
