@@ -51,6 +51,12 @@ class Agent:
         return Look(q=q, loss=losses)  # type: ignore[arg-type]
 
 
+def worker_rng(seed: int, index: int, restarts: int = 0) -> np.random.Generator:
+    """Worker `index`'s random stream: episodes, exploration, batches (the single-process
+    trainer is worker 0). A restarted worker draws a new stream, not its first episodes again."""
+    return np.random.default_rng([seed, index] + ([restarts] if restarts else []))
+
+
 def choose(q: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
     """Greedy per joint; with probability epsilon (drawn per joint) a uniform action."""
     action = q.argmax(axis=-1)

@@ -42,6 +42,8 @@ class Checkpoint:
     layout: list[tuple[str, tuple[int, ...]]]
     counters: dict[str, int] = field(default_factory=dict)
     """episodes, updates_applied, updates_dropped, ... (whatever the trainer counts)."""
+    run_id: str = ""
+    """The run that wrote it (a restarted parameter server reloads only its own run's)."""
 
 
 def _digest(tensors: list[torch.Tensor]) -> str:
@@ -63,7 +65,7 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
         "config": ckpt.config.to_dict(), "version": int(ckpt.version),
         "weights": weights, "adam_step": int(ckpt.adam["step"]), "adam_exp_avg": m, "adam_exp_avg_sq": v,
         "layout": [[name, list(shape)] for name, shape in ckpt.layout],
-        "counters": {k: int(v) for k, v in ckpt.counters.items()},
+        "counters": {k: int(v) for k, v in ckpt.counters.items()}, "run_id": str(ckpt.run_id),
         "sha256": _digest([weights, m, v]),
     }
     buffer = io.BytesIO()
@@ -106,6 +108,7 @@ def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | 
         weights, m, v = payload["weights"], payload["adam_exp_avg"], payload["adam_exp_avg_sq"]
         layout = [(str(name), tuple(int(s) for s in shape)) for name, shape in payload["layout"]]
         version, step, counters = int(payload["version"]), int(payload["adam_step"]), dict(payload["counters"])
+        run_id = str(payload.get("run_id", ""))
         digest = payload["sha256"]
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path} is missing or has malformed fields: {e}") from e
@@ -125,4 +128,4 @@ def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | 
         raise CheckpointError(f"{path} has an invalid config: {e}") from e
     return Checkpoint(config=config, version=version, weights=weights.numpy().copy(),
                       adam={"step": step, "exp_avg": m, "exp_avg_sq": v}, layout=layout,
-                      counters={k: int(c) for k, c in counters.items()})
+                      counters={k: int(c) for k, c in counters.items()}, run_id=run_id)

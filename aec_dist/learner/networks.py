@@ -96,6 +96,8 @@ class AECNet(nn.Module):
     def set_flat(self, flat: np.ndarray) -> None:
         if flat.shape != (self.n_params,) or flat.dtype != np.float32:
             raise ValueError(f"weights must be float32 of shape ({self.n_params},), got {flat.dtype} {flat.shape}")
+        if not flat.flags.writeable:  # e.g. zero-copy from Ray's object store
+            flat = flat.copy()
         with torch.no_grad():
             torch.nn.utils.vector_to_parameters(torch.from_numpy(flat), self.parameters())
 

@@ -31,6 +31,11 @@ class ReplayBuffer:
             self._next = (i + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
 
+    def contents(self) -> dict[str, np.ndarray]:
+        """Copies of the stored transitions, oldest first (the arguments of `add`)."""
+        order = (np.arange(self.size) + (self._next if self.size == self.capacity else 0)) % self.capacity
+        return {"magno": self.magno[order], "actions": self.actions[order], "rewards": self.rewards[order]}
+
     def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
         """Uniform over the stored transitions, with replacement: a batch is full from the
         first episode on, and once 1000 are stored about 9 % of a batch of 200 are repeats."""

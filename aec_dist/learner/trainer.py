@@ -11,12 +11,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
-from aec_dist.learner.agent import Agent, play_episode
+from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.evaluation import test_error
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.replay import ReplayBuffer
@@ -37,7 +36,7 @@ class Trainer:
         self.episodes = 0
         self.adam = Adam(self.net.n_params, self.net.n_ae_params, config.ae_lr, config.critic_lr)
         self.buffer = ReplayBuffer(config.buffer_size)
-        self.rng = np.random.default_rng(config.seed)
+        self.rng = worker_rng(config.seed, 0)  # the same stream as distributed worker 0
         self.env = BinocularHeadEnv(config)
         self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli)
         self.agent = Agent(self.net, config.precision)

@@ -120,6 +120,8 @@ class Adam:
         beta1, beta2 = self.betas
         self.step_count += 1
         step = float(self.step_count)
+        if not grad.flags.writeable:  # e.g. zero-copy from Ray's object store
+            grad = grad.copy()
         p_all, g_all = torch.from_numpy(params), torch.from_numpy(grad)
         for sl, lr in self.groups:
             param, g, m, v = p_all[sl], g_all[sl], self.exp_avg[sl], self.exp_avg_sq[sl]

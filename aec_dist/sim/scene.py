@@ -12,14 +12,34 @@ prefiltered texture resolution fits every distance and a far screen cannot alias
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import shutil
+import sys
 import tempfile
 
 import cv2
 import numpy as np
-import pybullet
+
+
+@contextlib.contextmanager
+def _quiet():
+    """pybullet writes its build time to stderr on import and on connect: keep it out
+    of every worker's log (only during those calls)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+with _quiet():
+    import pybullet
 
 from aec_dist.sim.head import INTEROCULAR_M, PX_DEG, HeadState, px_to_rad
 
@@ -71,7 +91,8 @@ class Scene:
     """One pybullet DIRECT client with the screen; renders both eyes."""
 
     def __init__(self, screen_width_deg: float):
-        self.client = pybullet.connect(pybullet.DIRECT)
+        with _quiet():
+            self.client = pybullet.connect(pybullet.DIRECT)
         if self.client < 0:
             raise RuntimeError("pybullet could not start a DIRECT client")
         self.half_width = RENDER_RADIUS_M * math.tan(math.radians(screen_width_deg) / 2)

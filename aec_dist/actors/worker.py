@@ -1,0 +1,101 @@
+"""A simulator worker (SPEC §8): one pybullet simulator and one replay buffer per process.
+
+Loop: take the newest weights by version, play an episode, add its transitions to the
+buffer, compute the gradients on one batch, push them (with the version they came
+from, and the transitions) to the parameter server. Asking for the newest version is
+answered at once (the server's control group never queues behind updates), so a
+worker never waits for another. Only with max_staleness 0 does it wait for its own
+push to be applied before playing on: the synchronous limit, which reproduces the
+single-process trainer exactly.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import ray
+import torch
+
+from aec_dist.config import Config
+from aec_dist.interfaces import Push, PushReply, WeightsTag
+from aec_dist.learner.agent import Agent, play_episode, worker_rng
+from aec_dist.learner.networks import AECNet
+from aec_dist.learner.replay import ReplayBuffer
+from aec_dist.learner.update import compute_gradients
+from aec_dist.sim.env import BinocularHeadEnv
+
+
+class SimulatorWorker:
+    def __init__(self, config: Config, index: int, server_name: str):
+        torch.set_num_threads(config.torch_threads)
+        self.config, self.index = config, index
+        self.server = ray.get_actor(server_name)
+        self.env = BinocularHeadEnv(config)
+        self.net = AECNet()
+        self.agent = Agent(self.net, config.precision)
+        self.buffer = ReplayBuffer(config.buffer_size)
+        hello = ray.get(self.server.register.remote(index, ray.get_runtime_context().get_node_id(), os.getpid()))
+        if hello["mirror"] is not None:  # a restarted worker keeps its experience
+            self.buffer.add(**hello["mirror"])
+        self.rng = worker_rng(config.seed, index, hello["restarts"])
+        self.tag: WeightsTag | None = None
+        self._adopt(*ray.get(self.server.latest.remote()))
+
+    def _adopt(self, tag: WeightsTag, ref: list) -> None:
+        """Load `tag`'s weights if they are newer than those held (or from a restarted server)."""
+        restarted = self.tag is not None and tag.incarnation != self.tag.incarnation
+        if self.tag is None or restarted or tag.version > self.tag.version:
+            self.net.set_flat(ray.get(ref[0]).flat)
+            self.tag = tag
+        if restarted:  # the new server has no mirror of this buffer: send it
+            self.server.restore_mirror.remote(self.index, **self.buffer.contents())
+
+    def _settle(self, pending, wait: bool) -> bool:
+        """Take the reply of the push in flight (if it has come, or waiting for it);
+        False when the run is over."""
+        if pending is None or not (wait or ray.wait([pending], timeout=0)[0]):
+            return True
+        reply: PushReply = ray.get(pending)
+        self._adopt(reply.latest, reply.weights_ref)
+        return not reply.stop
+
+    def run(self) -> int:
+        """Play and push until the server says stop; returns the episodes this process played."""
+        cfg = self.config
+        synchronous = cfg.max_staleness == 0
+        pending = None  # the push in flight: at most one (backpressure)
+        played = 0
+        while True:
+            if synchronous:
+                if not self._settle(pending, wait=True):
+                    return played
+                pending = None
+            else:
+                self._adopt(*ray.get(self.server.latest.remote()))
+            base = self.tag
+            t0 = time.perf_counter()
+            episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
+                                   reward_scale=cfg.reward_scale, seed=int(self.rng.integers(2**31)))
+            self.buffer.add(episode.magno, episode.actions, episode.rewards)
+            t1 = time.perf_counter()
+            grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size), cfg.precision)
+            t2 = time.perf_counter()
+            summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0, "perf/gradient_s": t2 - t1}
+            if not self._settle(pending, wait=True):
+                return played
+            pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,
+                                                   magno=episode.magno, actions=episode.actions,
+                                                   rewards=episode.rewards, summary=summary))
+            played += 1
+
+
+def create(config: Config, index: int, server_name: str, placement_group, run_id: str):
+    """Worker `index` in bundle `index` of the run's placement group (1 CPU each)."""
+    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+    actor_class = ray.remote(SimulatorWorker)
+    return actor_class.options(
+        name=f"aec-worker-{index}-{run_id}", num_cpus=1, max_restarts=-1, max_task_retries=-1,
+        scheduling_strategy=PlacementGroupSchedulingStrategy(placement_group, placement_group_bundle_index=index),
+    ).remote(config, index, server_name)

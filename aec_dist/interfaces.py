@@ -1,0 +1,64 @@
+"""The few contracts between the parts of a run (after Acme's interfaces module).
+
+A simulator worker plays episodes with the newest weights it holds, computes gradients
+on its own replay buffer and pushes them, with the transitions and the weight version
+they came from, to the parameter server; the server's reply tells it the newest
+version and where to fetch it. Weights are named by (incarnation, version): a
+parameter server restarted from a checkpoint starts a new incarnation, so version
+numbers it issues again can never be mistaken for the lost ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WeightsTag:
+    incarnation: str
+    version: int
+
+
+@dataclass
+class Push:
+    """What a worker sends after each episode."""
+
+    worker: int
+    base: WeightsTag
+    """The weights the episode was played and the gradient computed with."""
+    gradient: np.ndarray
+    """float32, the flat layout of AECNet."""
+    magno: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    """The episode's transitions (mirrored by the server so a restarted worker keeps its buffer)."""
+    summary: dict[str, float] = field(default_factory=dict)
+    """The episode's numbers for monitoring: errors/, rewards/, losses/, perf/."""
+
+
+@dataclass
+class PushReply:
+    applied: bool
+    reason: str
+    """"applied", or why not: "stale", "nonfinite", "restart" (older incarnation), "budget",
+    "malformed" (not a float32 vector of the network's size)."""
+    latest: WeightsTag
+    weights_ref: list
+    """[ObjectRef of Weights] for `latest`, wrapped in a list so Ray passes the reference."""
+    stop: bool
+    """The run is over (episode budget reached or stop requested): leave the loop."""
+
+
+class WeightSource(Protocol):
+    def latest(self) -> tuple[WeightsTag, list]: ...
+
+
+class GradientSink(Protocol):
+    def push(self, push: Push) -> PushReply: ...
+
+
+Status = dict[str, Any]
+"""ParameterServer.status(): plain data, the same fields the gRPC GetStatus returns."""

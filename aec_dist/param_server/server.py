@@ -1,0 +1,261 @@
+"""The parameter server (SPEC §8): one Ray actor holding the weights and the Adam state.
+
+It applies each gradient as it arrives (never waiting for all workers), bumps the
+version, and publishes the newest weights once per version as one object-store
+reference that every worker shares. Each gradient's staleness (server version minus
+the version it was computed on) is recorded; gradients staler than `max_staleness`,
+non-finite ones, and ones from before a server restart are dropped and counted.
+
+Concurrency: pushes run one at a time in the "grad" group; status, weights and
+control calls run in the "control" group, so they never queue behind an update. One
+lock guards the weights while they are changed or copied.
+
+Restart: Ray restarts the actor after a crash; it then reloads the run's latest
+checkpoint (its version never goes back past it) under a new incarnation.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+
+from aec_dist.config import Config
+from aec_dist.interfaces import Push, PushReply, Status, WeightsTag
+from aec_dist.learner import checkpoint
+from aec_dist.learner.networks import AECNet, Weights, init_weights
+from aec_dist.learner.replay import ReplayBuffer
+from aec_dist.learner.update import Adam
+from aec_dist.logs import read_jsonl, run_logger
+from aec_dist.sim.head import JOINTS
+
+HEARTBEAT_LOST_S = 60.0
+"""A worker silent for this long is reported lost."""
+DROP_REASONS = ("stale", "nonfinite", "restart", "budget", "malformed")
+
+
+class ParameterServer:
+    def __init__(self, config: Config, run_id: str, resume: str = ""):
+        import torch
+
+        torch.set_num_threads(1)
+        self.config, self.run_id = config, run_id
+        self.run_dir = Path(config.run_dir)
+        self.ckpt_path = self.run_dir / checkpoint.FILE_NAME
+        self.incarnation = uuid.uuid4().hex[:8]
+        self.started = time.time()
+        self._lock = threading.Lock()
+        net = AECNet()
+        self.layout = net.layout
+        self.adam = Adam(net.n_params, net.n_ae_params, config.ae_lr, config.critic_lr)
+        self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DROP_REASONS},
+                         "restarts": 0}
+        self.restored_from = ""
+        source = self._checkpoint_to_restore(resume)
+        if source is not None:
+            ckpt = checkpoint.load(source, expected_layout=self.layout)
+            self.flat, self.version = ckpt.weights, ckpt.version
+            self.adam.load_state_dict(ckpt.adam)
+            self.counters.update(ckpt.counters)
+            self.restored_from = str(source)
+            if source == self.ckpt_path:
+                self.counters["restarts"] += 1
+        else:
+            _, weights = init_weights(config.seed)
+            self.flat, self.version = weights.flat, 0
+        self.stop_requested = False
+        self.staleness_hist: collections.Counter[int] = collections.Counter()
+        self.workers: dict[int, dict[str, Any]] = {}
+        self.mirrors: dict[int, ReplayBuffer] = {}
+        self.recent: collections.deque[dict[str, float]] = collections.deque(maxlen=20)
+        self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
+        self.last_checkpoint = {"path": str(self.ckpt_path) if source else "", "version": self.version,
+                                "time": time.time() if source else 0.0}
+        self.history = self._history_from_log()
+        self.logger = run_logger(self.run_dir, config.tensorboard)
+        self._published: tuple[int, list] | None = None
+
+    def _checkpoint_to_restore(self, resume: str) -> Path | None:
+        """After a crash of this run: its own latest checkpoint; else the --resume one."""
+        if self.ckpt_path.is_file():
+            try:
+                own = checkpoint.load(self.ckpt_path, expected_layout=self.layout)
+            except checkpoint.CheckpointError:
+                own = None
+            if own is not None and own.run_id == self.run_id:
+                return self.ckpt_path
+        return checkpoint.resolve(resume) if resume else None
+
+    def _history_from_log(self) -> dict[str, list]:
+        tests: list[dict] = []
+        path = self.run_dir / "metrics.jsonl"
+        if path.is_file():
+            tests = [r for r in read_jsonl(path) if "errors/test_pan" in r]
+        return {"tests": tests}
+
+    # --- the training path ---
+    @ray.method(concurrency_group="grad")
+    def push(self, push: Push) -> PushReply:
+        now = time.time()
+        worker = self.workers.setdefault(push.worker, {"episodes": 0, "restarts": 0, "node": "", "pid": 0})
+        worker["last_heartbeat"] = now
+        base = push.base
+        reason = "applied"
+        staleness = self.version - base.version
+        if self.stop_requested or (self.config.episodes and self.counters["episodes"] >= self.config.episodes):
+            reason = "budget"
+        elif base.incarnation != self.incarnation:
+            reason = "restart"
+        elif staleness > self.config.max_staleness:
+            reason = "stale"
+        elif not (isinstance(push.gradient, np.ndarray) and push.gradient.dtype == np.float32
+                  and push.gradient.shape == self.flat.shape):
+            reason = "malformed"
+        elif not np.isfinite(push.gradient).all():
+            reason = "nonfinite"
+        if reason == "applied":
+            with self._lock:
+                self.adam.step(self.flat, push.gradient)
+                self.version += 1
+            self.counters["updates_applied"] += 1
+            self.counters["episodes"] += 1
+            self.staleness_hist[staleness] += 1
+            worker["episodes"] += 1
+            worker["last_staleness"] = staleness
+            self._mirror(push)
+            self.recent.append(push.summary)
+            self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
+        else:
+            self.counters[f"dropped_{reason}"] += 1
+        record = {**push.summary, "worker": push.worker, "staleness": staleness, "version": self.version,
+                  "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
+        self.logger.write(record, self.counters["episodes"])
+        if reason == "applied" and self.version % self.config.checkpoint_every == 0:
+            self._save()
+        tag, ref = self.latest()
+        done = self.stop_requested or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes)
+        return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done)
+
+    def _mirror(self, push: Push) -> None:
+        if push.worker not in self.mirrors:
+            self.mirrors[push.worker] = ReplayBuffer(self.config.buffer_size)
+        self.mirrors[push.worker].add(push.magno, push.actions, push.rewards)
+
+    # --- weights and control ---
+    @ray.method(concurrency_group="control")
+    def latest(self) -> tuple[WeightsTag, list]:
+        """The newest weights: one ray.put per version, shared by everyone who asks."""
+        with self._lock:
+            version = self.version
+            if self._published is None or self._published[0] != version:
+                self._published = (version, [ray.put(Weights(version=version, flat=self.flat.copy()))])
+            return WeightsTag(self.incarnation, version), self._published[1]
+
+    @ray.method(concurrency_group="control")
+    def register(self, worker: int, node: str, pid: int) -> dict[str, Any]:
+        """A worker (re)starting: how often it restarted, and its mirrored replay buffer."""
+        if worker in self.workers and self.workers[worker].get("pid") not in (None, pid):
+            self.workers[worker]["restarts"] += 1
+        w = self.workers.setdefault(worker, {"episodes": 0, "restarts": 0})
+        w.update(node=node, pid=pid, last_heartbeat=time.time(), state="running")
+        mirror = self.mirrors.get(worker)
+        w["restored_transitions"] = len(mirror) if mirror is not None else 0
+        return {"restarts": w["restarts"], "mirror": mirror.contents() if mirror is not None else None}
+
+    @ray.method(concurrency_group="control")
+    def restore_mirror(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+        """A worker re-uploading its buffer after this server restarted (mirrors are not checkpointed)."""
+        buf = ReplayBuffer(self.config.buffer_size)
+        buf.add(magno, actions, rewards)
+        self.mirrors[worker] = buf
+
+    @ray.method(concurrency_group="control")
+    def report_test(self, result: dict) -> None:
+        """The evaluator's SPEC §9 test error, at the episode and version it measured."""
+        values = {f"errors/test_{j}": result[j] for j in JOINTS}
+        values.update({"eval/version": result["version"], "eval/episode": result["episode"],
+                       "perf/eval_s": result.get("seconds", 0.0)})
+        self.history["tests"].append({"step": result["episode"], **values})
+        self.logger.write(values, result["episode"])
+
+    @ray.method(concurrency_group="control")
+    def save_checkpoint(self) -> dict:
+        return self._save()
+
+    def _save(self) -> dict:
+        with self._lock:
+            ckpt = checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
+                                         adam=self.adam.state_dict(), layout=self.layout,
+                                         counters=dict(self.counters), run_id=self.run_id)
+        path = checkpoint.save(ckpt, self.ckpt_path)
+        self.last_checkpoint = {"path": str(path), "version": ckpt.version, "time": time.time()}
+        return dict(self.last_checkpoint)
+
+    @ray.method(concurrency_group="control")
+    def request_stop(self) -> None:
+        self.stop_requested = True
+
+    @ray.method(concurrency_group="control")
+    def status(self) -> Status:
+        now = time.time()
+        hist = dict(sorted(self.staleness_hist.items()))
+        total = sum(hist.values())
+        recent = list(self.recent)
+        keys = {k for r in recent for k in r}
+        latest = {k: float(np.mean([r[k] for r in recent if k in r])) for k in sorted(keys)}
+        workers = {}
+        for i, w in sorted(self.workers.items()):
+            age = now - w.get("last_heartbeat", now)
+            workers[i] = {**w, "state": "lost" if age > HEARTBEAT_LOST_S else w.get("state", "running"),
+                          "heartbeat_age_s": age}
+        done = bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes)
+        return {
+            "run_id": self.run_id, "incarnation": self.incarnation, "pid": os.getpid(),
+            "state": "done" if done else "stopping" if self.stop_requested else "running",
+            "version": self.version, "counters": dict(self.counters), "episodes_target": self.config.episodes,
+            "staleness": {"histogram": hist, "mean": sum(k * v for k, v in hist.items()) / total if total else 0.0,
+                          "max": max(hist) if hist else 0, "bound": self.config.max_staleness},
+            "throughput": self._throughput(now), "latest": latest, "workers": workers,
+            "tests": self.history["tests"][-1] if self.history["tests"] else None,
+            "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
+            "started": self.started,
+        }
+
+    @ray.method(concurrency_group="control")
+    def history_of_tests(self) -> list[dict]:
+        return list(self.history["tests"])
+
+    def _throughput(self, now: float, window_s: float = 30.0) -> dict[str, float]:
+        points = [p for p in self.rate_window if now - p[0] <= window_s]
+        if len(points) < 2 or points[-1][0] <= points[0][0]:
+            return {"episodes_per_s": 0.0, "updates_per_s": 0.0}
+        dt = points[-1][0] - points[0][0]
+        return {"episodes_per_s": (points[-1][1] - points[0][1]) / dt,
+                "updates_per_s": (points[-1][2] - points[0][2]) / dt}
+
+    @ray.method(concurrency_group="control")
+    def close(self) -> None:
+        self.logger.close()
+
+
+def actor_name(run_id: str) -> str:
+    return f"aec-param-server-{run_id}"
+
+
+def create(config: Config, run_id: str, resume: str, node_id: str):
+    """The named, restartable actor, pinned to the launcher's node (where the run
+    directory is), with no CPU reserved: applying Adam is a few ms per update."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    actor_class = ray.remote(concurrency_groups={"grad": 1, "control": 4})(ParameterServer)
+    return actor_class.options(
+        name=actor_name(run_id), num_cpus=0, max_restarts=-1, max_task_retries=-1,
+        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=True),
+    ).remote(config, run_id, resume)

@@ -1,0 +1,105 @@
+"""The parameter-server actor on a real local Ray: staleness, rejection, publishing,
+and status answered while updates queue."""
+
+import time
+
+import numpy as np
+import pytest
+import ray
+
+from aec_dist.config import Config
+from aec_dist.interfaces import Push, WeightsTag
+from aec_dist.learner import checkpoint
+from aec_dist.learner.networks import AECNet
+from aec_dist.param_server import server as ps
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(address="local", num_cpus=2, namespace="aec_dist_test", logging_level="ERROR",
+             include_dashboard=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture()
+def server(local_ray, tmp_path):
+    config = Config(run_dir=str(tmp_path / "run"), max_staleness=2, buffer_size=100, batch_size=10,
+                    checkpoint_every=1000, tensorboard=False)
+    actor = ps.create(config, "testrun", "", ray.get_runtime_context().get_node_id())
+    yield actor, config
+    ray.kill(actor, no_restart=True)
+
+
+N = AECNet().n_params
+EMPTY = dict(magno=np.zeros((1, 2, 12, 32, 32), np.uint8), actions=np.zeros((1, 3), np.int64),
+             rewards=np.zeros((1, 3), np.float32))
+
+
+def push(actor, base, grad=None, worker=0):
+    grad = np.full(N, 1e-3, np.float32) if grad is None else grad
+    return ray.get(actor.push.remote(Push(worker=worker, base=base, gradient=grad, summary={"losses/x": 1.0},
+                                          **EMPTY)))
+
+
+def test_apply_stale_nonfinite_and_restart(server):
+    actor, _ = server
+    tag, ref = ray.get(actor.latest.remote())
+    before = ray.get(ref[0]).flat.copy()
+    reply = push(actor, tag)
+    assert reply.applied and reply.latest.version == 1
+    after = ray.get(reply.weights_ref[0])
+    assert after.version == 1 and not np.array_equal(after.flat, before)
+    for _ in range(3):  # versions 2, 3, 4, all computed on version 0: staleness 1, 2, then 3 > 2
+        reply = push(actor, tag)
+    assert (reply.applied, reply.reason, reply.latest.version) == (False, "stale", 3)
+    bad = np.full(N, 1e-3, np.float32)
+    bad[123] = np.nan
+    reply = push(actor, reply.latest, bad)
+    assert (reply.applied, reply.reason, reply.latest.version) == (False, "nonfinite", 3)
+    np.testing.assert_array_equal(ray.get(reply.weights_ref[0]).flat, ray.get(ray.get(actor.latest.remote())[1][0]).flat)
+    reply = push(actor, WeightsTag("other", 3))
+    assert reply.reason == "restart"
+    reply = push(actor, reply.latest, np.zeros(10, np.float32))
+    assert reply.reason == "malformed"
+    status = ray.get(actor.status.remote())
+    c = status["counters"]
+    assert (c["updates_applied"], c["dropped_stale"], c["dropped_nonfinite"], c["dropped_restart"],
+            c["dropped_malformed"]) == (3, 1, 1, 1, 1)
+    assert status["staleness"]["histogram"] == {0: 1, 1: 1, 2: 1}
+    assert status["workers"][0]["episodes"] == 3 and status["latest"]["losses/x"] == 1.0
+
+
+def test_weights_are_published_once_per_version(server):
+    actor, _ = server
+    (t1, r1), (t2, r2) = ray.get([actor.latest.remote(), actor.latest.remote()])
+    assert t1 == t2 and r1[0] == r2[0]  # the same object for everyone
+    reply = push(actor, t1)
+    t3, r3 = ray.get(actor.latest.remote())
+    assert t3.version == 1 and r3[0] == reply.weights_ref[0] and r3[0] != r1[0]
+
+
+def test_status_does_not_queue_behind_updates(server):
+    actor, _ = server
+    tag, _ = ray.get(actor.latest.remote())
+    one = ray.put(Push(worker=1, base=tag, gradient=np.full(N, 1e-4, np.float32), **EMPTY))
+    pending = [actor.push.remote(one) for _ in range(200)]  # ~1-2 s of queued updates
+    start = time.perf_counter()
+    status = ray.get(actor.status.remote())
+    latency = time.perf_counter() - start
+    ray.get(pending)
+    done = status["counters"]["updates_applied"] + sum(
+        v for k, v in status["counters"].items() if k.startswith("dropped_"))
+    assert done < 200 and latency < 0.5, (done, latency)
+
+
+def test_checkpoint_and_budget(server, tmp_path):
+    actor, config = server
+    tag, _ = ray.get(actor.latest.remote())
+    push(actor, tag)
+    info = ray.get(actor.save_checkpoint.remote())
+    ckpt = checkpoint.load(info["path"])
+    assert ckpt.version == 1 and ckpt.run_id == "testrun" and ckpt.counters["episodes"] == 1
+    ray.get(actor.request_stop.remote())
+    reply = push(actor, ray.get(actor.latest.remote())[0])
+    assert reply.stop and reply.reason == "budget" and not reply.applied

@@ -1,0 +1,76 @@
+"""`python -m aec_dist.launch` end to end on an embedded local Ray (no cluster running)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from aec_dist.config import Config
+from aec_dist.learner import checkpoint
+from aec_dist.learner.trainer import Trainer
+from aec_dist.logs import read_jsonl
+from tests.ray_helpers import TINY, launch
+
+
+def test_embedded_run_to_completion(tmp_path):
+    out = launch(["--workers", "2", "--episodes", "24", "--eval-every", "12", "--run-dir", "run", *TINY],
+                 cwd=tmp_path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "started an embedded local Ray" in out.stdout
+    assert "final test error: pan" in out.stdout
+    ckpt = checkpoint.load(tmp_path / "run")
+    assert ckpt.version == 24 and ckpt.counters["episodes"] == 24 and ckpt.counters["updates_applied"] == 24
+    records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
+    applied = [r for r in records if r.get("applied")]
+    assert len(applied) == 24 and {r["worker"] for r in applied} == {0, 1}
+    assert all(0 <= r["staleness"] <= Config().max_staleness for r in applied)
+    assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
+    tests = [r for r in records if "errors/test_vergence" in r]
+    assert [r["step"] >= 12 for r in tests] and tests[-1]["eval/version"] == 24  # periodic + final
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["config"]["workers"] == 2
+
+
+def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path):
+    """The synchronous limit of the asynchronous scheme: bit-identical weights."""
+    flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
+             "--run-dir", "run", *TINY]
+    out = launch(flags, cwd=tmp_path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    distributed = checkpoint.load(tmp_path / "run")
+    trainer = Trainer(Config(seed=7, batch_size=20, buffer_size=100, torch_threads=1))
+    try:
+        for _ in range(5):
+            trainer.train_episode()
+        np.testing.assert_array_equal(distributed.weights, trainer.flat)
+        assert distributed.version == trainer.version == 5
+    finally:
+        trainer.close()
+
+
+@pytest.mark.parametrize("flags,code,message", [
+    (["--workers", "3"], 1, "cannot place 3 workers: the cluster has 2 CPUs"),
+    (["--resume", "nowhere/checkpoint.pt"], 2, "no checkpoint at nowhere/checkpoint.pt"),
+    (["--stimuli", "empty"], 2, "holds no images"),
+    (["--workers", "0"], 2, "workers must be > 0"),
+    (["--reward", "newest"], 2, "invalid choice"),
+])
+def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):
+    (tmp_path / "empty").mkdir()
+    out = launch([*flags, "--episodes", "4", "--run-dir", "run", *TINY], cwd=tmp_path, timeout=120)
+    assert out.returncode == code, out.stdout + out.stderr
+    assert message in out.stderr
+
+
+def test_resume_continues_versions_and_counters(tmp_path):
+    first = launch(["--workers", "1", "--episodes", "6", "--eval-every", "0", "--run-dir", "a", *TINY], cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    # a run dir that holds a checkpoint is not silently overwritten
+    again = launch(["--workers", "1", "--episodes", "6", "--run-dir", "a", *TINY], cwd=tmp_path, timeout=60)
+    assert again.returncode == 2 and "--resume a" in again.stderr
+    second = launch(["--workers", "1", "--episodes", "10", "--eval-every", "0", "--run-dir", "b", "--resume", "a",
+                     *TINY], cwd=tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert "resumed from" in second.stdout
+    b = checkpoint.load(tmp_path / "b")
+    assert b.version == 10 and b.counters["episodes"] == 10 and b.adam["step"] == 10
