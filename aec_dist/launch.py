@@ -26,6 +26,7 @@ from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.learner import checkpoint
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
+from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, resolve_token
 
 NAMESPACE = "aec_dist"
 """Ray namespace of every run's named actors (so other drivers and tools can find them)."""
@@ -61,27 +62,27 @@ def _layout():
     return AECNet().layout
 
 
-def connect(address: str) -> tuple[str, bool]:
+def connect(address: str) -> tuple[str, str]:
     """Join the cluster at `address`, or a running local one, or start an embedded one.
-    Returns (how, embedded)."""
+    Returns (what happened, dashboard URL or "")."""
     import ray
     from ray.exceptions import AuthenticationError
 
     options = {"namespace": NAMESPACE, "logging_level": "WARNING"}
     try:
         if address:
-            ray.init(address=address, **options)
-            return f"joined the Ray cluster at {address}", False
-        try:
-            ray.init(address="auto", **options)
-            return "joined the running Ray cluster", False
-        except ConnectionError:
-            ray.init(address="local", **options)
-            return "started an embedded local Ray (no cluster was running)", True
+            ctx, how = ray.init(address=address, **options), f"joined the Ray cluster at {address}"
+        else:
+            try:
+                ctx, how = ray.init(address="auto", **options), "joined the running Ray cluster"
+            except ConnectionError:
+                ctx = ray.init(address="local", **options)
+                how = "started an embedded local Ray (no cluster was running)"
     except AuthenticationError as e:
         raise LaunchError(f"Ray refused the connection: {e}") from e
     except ConnectionError as e:
         raise LaunchError(f"cannot reach a Ray cluster at {address!r}: {e}") from e
+    return how, getattr(ctx, "dashboard_url", "") or ""
 
 
 class Launcher:
@@ -91,6 +92,7 @@ class Launcher:
         self.config = config
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.stop_reason = ""
+        self.run_state = "starting"
         self.status: dict = {}
         self.status_time = 0.0
         self.eval_pending = None
@@ -165,12 +167,22 @@ class Launcher:
     # --- control (also used by the gRPC service) ---
     def snapshot(self) -> dict:
         with self._lock:
-            return {**self.status, "status_time": self.status_time, "stop_reason": self.stop_reason,
-                    "final_test": self.final_test}
+            return {**self.status, "run_id": self.run_id, "run_state": self.run_state,
+                    "config": self.config.to_dict(), "status_time": self.status_time,
+                    "stop_reason": self.stop_reason, "final_test": self.final_test}
+
+    def curves(self, max_points: int) -> dict:
+        import ray
+
+        if self.server is None:
+            return {"tests": [], "losses": []}
+        return ray.get(self.server.curves.remote(max_points), timeout=60)
 
     def request_checkpoint(self) -> dict:
         import ray
 
+        if self.server is None:
+            raise RuntimeError("the run has not started yet")
         return ray.get(self.server.save_checkpoint.remote(), timeout=120)
 
     def request_stop(self, reason: str) -> None:
@@ -239,15 +251,28 @@ def main(argv: list[str] | None = None) -> int:
     except (StimulusError, checkpoint.CheckpointError, LaunchError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    launcher = Launcher(config)
+    # The status service comes first: a taken port fails the launch before anything starts.
+    token = resolve_token(config.run_dir, config.grpc_token)
+    grpc_server = StatusServer(launcher, config.grpc_address, token)
     try:
-        how, embedded = connect(config.address)
+        grpc_server.start()
+    except GrpcError as e:
+        print(f"error: {e} (choose another --grpc-address)", file=sys.stderr)
+        return 2
+    try:
+        how, dashboard = connect(config.address)
     except LaunchError as e:
         print(f"error: {e}", file=sys.stderr)
+        grpc_server.stop()
         return 1
     import ray
 
-    print(f"aec_dist: {how}; {ray.cluster_resources().get('CPU', 0):g} CPUs", flush=True)
-    launcher = Launcher(config)
+    print(f"aec_dist: {how}; {ray.cluster_resources().get('CPU', 0):g} CPUs; status on "
+          f"grpc://{config.grpc_address} (python -m aec_dist.status --address {config.grpc_address}), "
+          f"control token in {Path(config.run_dir) / TOKEN_FILE}", flush=True)
+    print(f"Ray dashboard: http://{dashboard} (token auth: log in with the token `ray get-auth-token` prints)"
+          if dashboard else "Ray dashboard: not running", flush=True)
     stop_signals: list[int] = []
 
     def on_signal(signum, frame):
@@ -262,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     try:
         launcher.start()
+        launcher.run_state = "running"
         print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}"
               + (f", resumed from {launcher.status['restored_from']} at version {launcher.status['version']}"
                  if launcher.status.get("restored_from") else ""), flush=True)
@@ -273,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(progress_line(status, time.time() - start), flush=True)
             time.sleep(0.5)
         completed = launcher.finished()
+        launcher.run_state = "stopping"
         ckpt = launcher.stop(evaluate=completed)
+        launcher.run_state = "done" if completed else "stopped"
         print(progress_line(launcher.status, time.time() - start))
         if launcher.final_test:
             t = launcher.final_test
@@ -283,14 +311,16 @@ def main(argv: list[str] | None = None) -> int:
               + (f"; stopped by {launcher.stop_reason}" if launcher.stop_reason else ""), flush=True)
     except LaunchError as e:
         print(f"error: {e}", file=sys.stderr)
-        code = 1
+        launcher.run_state, code = "failed", 1
     except ray.exceptions.RayTaskError as e:
         print(f"error: an actor of the run failed:\n{e}", file=sys.stderr)
-        code = 1
+        launcher.run_state, code = "failed", 1
     finally:
         launcher.shutdown()
+        grpc_server.stop()
         ray.shutdown()
     return code
+
 
 
 if __name__ == "__main__":

@@ -10,9 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-TINY = ["--batch-size", "20", "--buffer-size", "100", "--eval-stimuli", "1", "--log-every", "1",
-        "--no-tensorboard"]
-"""Flags that make a run cheap: small batches, one test stimulus."""
+def tiny() -> list[str]:
+    """Flags that make a run cheap (small batches, one test stimulus) and give it a free
+    gRPC port."""
+    return ["--batch-size", "20", "--buffer-size", "100", "--eval-stimuli", "1", "--log-every", "1",
+            "--no-tensorboard", "--grpc-address", f"127.0.0.1:{free_port()}"]
 
 
 def free_port() -> int:

@@ -10,7 +10,7 @@ import pytest
 import ray
 
 from aec_dist.learner import checkpoint
-from tests.ray_helpers import TINY, Cluster, start_launch, wait_for
+from tests.ray_helpers import Cluster, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def run(cluster, tmp_path_factory):
     """A run joined to the cluster, going until stopped, checkpointing every 5 updates."""
     cwd = tmp_path_factory.mktemp("launch")
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
-                         "--checkpoint-every", "5", "--run-dir", "run", *TINY], cwd=cwd)
+                         "--checkpoint-every", "5", "--run-dir", "run", *tiny()], cwd=cwd)
     info = wait_for(lambda: (cwd / "run" / "run.json").is_file() and json.loads((cwd / "run" / "run.json").read_text()),
                     60, what="run.json")
     server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")

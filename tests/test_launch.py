@@ -9,11 +9,12 @@ from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
-from tests.ray_helpers import TINY, launch
+from tests.ray_helpers import launch, tiny
 
 
 def test_embedded_run_to_completion(tmp_path):
-    out = launch(["--workers", "2", "--episodes", "24", "--eval-every", "12", "--run-dir", "run", *TINY],
+    flags = [f for f in tiny() if f != "--no-tensorboard"]
+    out = launch(["--workers", "2", "--episodes", "24", "--eval-every", "12", "--run-dir", "run", *flags],
                  cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "started an embedded local Ray" in out.stdout
@@ -23,18 +24,26 @@ def test_embedded_run_to_completion(tmp_path):
     records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
     applied = [r for r in records if r.get("applied")]
     assert len(applied) == 24 and {r["worker"] for r in applied} == {0, 1}
-    assert all(0 <= r["staleness"] <= Config().max_staleness for r in applied)
+    assert all(0 <= r["perf/staleness"] <= Config().max_staleness for r in applied)
     assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
     tests = [r for r in records if "errors/test_vergence" in r]
     assert [r["step"] >= 12 for r in tests] and tests[-1]["eval/version"] == 24  # periodic + final
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["config"]["workers"] == 2
+    # TensorBoard: a view of the same numbers, tags grouped by prefix
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"losses/ae_parvo", "errors/train_pan", "errors/test_vergence", "perf/staleness"} <= tags
+    assert {t.split("/")[0] for t in tags} <= {"losses", "errors", "rewards", "perf", "eval"}
 
 
 def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path):
     """The synchronous limit of the asynchronous scheme: bit-identical weights."""
     flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
-             "--run-dir", "run", *TINY]
+             "--run-dir", "run", *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     distributed = checkpoint.load(tmp_path / "run")
@@ -57,19 +66,19 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
 ])
 def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):
     (tmp_path / "empty").mkdir()
-    out = launch([*flags, "--episodes", "4", "--run-dir", "run", *TINY], cwd=tmp_path, timeout=120)
+    out = launch([*flags, "--episodes", "4", "--run-dir", "run", *tiny()], cwd=tmp_path, timeout=120)
     assert out.returncode == code, out.stdout + out.stderr
     assert message in out.stderr
 
 
 def test_resume_continues_versions_and_counters(tmp_path):
-    first = launch(["--workers", "1", "--episodes", "6", "--eval-every", "0", "--run-dir", "a", *TINY], cwd=tmp_path)
+    first = launch(["--workers", "1", "--episodes", "6", "--eval-every", "0", "--run-dir", "a", *tiny()], cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     # a run dir that holds a checkpoint is not silently overwritten
-    again = launch(["--workers", "1", "--episodes", "6", "--run-dir", "a", *TINY], cwd=tmp_path, timeout=60)
+    again = launch(["--workers", "1", "--episodes", "6", "--run-dir", "a", *tiny()], cwd=tmp_path, timeout=60)
     assert again.returncode == 2 and "--resume a" in again.stderr
     second = launch(["--workers", "1", "--episodes", "10", "--eval-every", "0", "--run-dir", "b", "--resume", "a",
-                     *TINY], cwd=tmp_path)
+                     *tiny()], cwd=tmp_path)
     assert second.returncode == 0, second.stderr
     assert "resumed from" in second.stdout
     b = checkpoint.load(tmp_path / "b")

@@ -34,10 +34,14 @@ from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam
 from aec_dist.logs import read_jsonl, run_logger
+from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
 
 HEARTBEAT_LOST_S = 60.0
 """A worker silent for this long is reported lost."""
+LOSS_BLOCK = 50
+"""Training numbers enter the history as means over blocks of this many episodes."""
+CURVE_PREFIXES = ("losses/", "rewards/", "errors/train_")
 DROP_REASONS = ("stale", "nonfinite", "restart", "budget", "malformed")
 
 
@@ -79,7 +83,9 @@ class ParameterServer:
         self.last_checkpoint = {"path": str(self.ckpt_path) if source else "", "version": self.version,
                                 "time": time.time() if source else 0.0}
         self.history = self._history_from_log()
+        self._block: list[dict[str, float]] = []
         self.logger = run_logger(self.run_dir, config.tensorboard)
+        self.metrics = RunMetrics(run_id)
         self._published: tuple[int, list] | None = None
 
     def _checkpoint_to_restore(self, resume: str) -> Path | None:
@@ -94,11 +100,20 @@ class ParameterServer:
         return checkpoint.resolve(resume) if resume else None
 
     def _history_from_log(self) -> dict[str, list]:
-        tests: list[dict] = []
+        """The curves so far, from the run's own log (after a restart)."""
+        history: dict[str, list] = {"tests": [], "losses": []}
         path = self.run_dir / "metrics.jsonl"
         if path.is_file():
-            tests = [r for r in read_jsonl(path) if "errors/test_pan" in r]
-        return {"tests": tests}
+            block: list[dict] = []
+            for r in read_jsonl(path):
+                if "errors/test_pan" in r:
+                    history["tests"].append(r)
+                elif r.get("applied"):
+                    block.append(r)
+                    if len(block) == LOSS_BLOCK:
+                        history["losses"].append(_block_mean(block))
+                        block = []
+        return history
 
     # --- the training path ---
     @ray.method(concurrency_group="grad")
@@ -131,12 +146,19 @@ class ParameterServer:
             worker["last_staleness"] = staleness
             self._mirror(push)
             self.recent.append(push.summary)
+            self._block.append({"step": self.counters["episodes"], **push.summary})
+            if len(self._block) == LOSS_BLOCK:
+                self.history["losses"].append(_block_mean(self._block))
+                self._block = []
             self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
         else:
             self.counters[f"dropped_{reason}"] += 1
-        record = {**push.summary, "worker": push.worker, "staleness": staleness, "version": self.version,
+        rates = self._throughput(now)
+        record = {**push.summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
+                  "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
         self.logger.write(record, self.counters["episodes"])
+        self.metrics.on_push(push.worker, reason, staleness, self.version, push.summary, rates)
         if reason == "applied" and self.version % self.config.checkpoint_every == 0:
             self._save()
         tag, ref = self.latest()
@@ -183,6 +205,7 @@ class ParameterServer:
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
                        "perf/eval_s": result.get("seconds", 0.0)})
         self.history["tests"].append({"step": result["episode"], **values})
+        self.metrics.on_test(result)
         self.logger.write(values, result["episode"])
 
     @ray.method(concurrency_group="control")
@@ -229,8 +252,13 @@ class ParameterServer:
         }
 
     @ray.method(concurrency_group="control")
-    def history_of_tests(self) -> list[dict]:
-        return list(self.history["tests"])
+    def curves(self, max_points: int = 500) -> dict[str, list]:
+        """Test errors (every evaluation) and training numbers (means over blocks of
+        episodes, merged further to at most max_points)."""
+        losses = self.history["losses"]
+        merge = max(1, -(-len(losses) // max(1, max_points)))
+        merged = [_merge(losses[i:i + merge]) for i in range(0, len(losses), merge)]
+        return {"tests": list(self.history["tests"]), "losses": merged}
 
     def _throughput(self, now: float, window_s: float = 30.0) -> dict[str, float]:
         points = [p for p in self.rate_window if now - p[0] <= window_s]
@@ -259,3 +287,19 @@ def create(config: Config, run_id: str, resume: str, node_id: str):
         name=actor_name(run_id), num_cpus=0, max_restarts=-1, max_task_retries=-1,
         scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=True),
     ).remote(config, run_id, resume)
+
+
+def _block_mean(records: list[dict]) -> dict[str, float]:
+    keys = {k for r in records for k in r if k.startswith(CURVE_PREFIXES)}
+    out = {k: float(np.mean([r[k] for r in records if k in r])) for k in sorted(keys)}
+    return {"episode": records[-1]["step"], "n": len(records), **out}
+
+
+def _merge(blocks: list[dict]) -> dict[str, float]:
+    if len(blocks) == 1:
+        return blocks[0]
+    n = sum(b["n"] for b in blocks)
+    keys = {k for b in blocks for k in b if k not in ("episode", "n")}
+    out = {k: sum(b[k] * b["n"] for b in blocks if k in b) / sum(b["n"] for b in blocks if k in b)
+           for k in sorted(keys)}
+    return {"episode": blocks[-1]["episode"], "n": n, **out}

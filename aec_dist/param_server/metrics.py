@@ -1,0 +1,58 @@
+"""Application metrics for the Ray dashboard / Prometheus (ray.util.metrics).
+
+Recorded by the parameter server, which sees every episode; exported by the node's
+metrics agent as ray_aec_* series, each tagged with the run id (and the worker,
+reason, loss or joint where it matters).
+"""
+
+from __future__ import annotations
+
+from ray.util import metrics
+
+from aec_dist.sim.head import JOINTS
+
+STALENESS_BOUNDARIES = [0.5, 1.5, 2.5, 3.5, 4.5, 8.5, 16.5, 32.5]
+
+
+class RunMetrics:
+    def __init__(self, run_id: str):
+        self.tags = {"run": run_id}
+        run = ("run",)
+        self.episodes = metrics.Counter("aec_episodes_total", "Episodes whose gradient was applied",
+                                        tag_keys=run + ("worker",))
+        self.applied = metrics.Counter("aec_updates_applied_total", "Gradients applied", tag_keys=run)
+        self.dropped = metrics.Counter("aec_updates_dropped_total", "Gradients dropped, by reason",
+                                       tag_keys=run + ("reason",))
+        self.staleness = metrics.Histogram("aec_gradient_staleness", "Versions between a gradient's weights and "
+                                           "the server's when applied", boundaries=STALENESS_BOUNDARIES,
+                                           tag_keys=run)
+        self.version = metrics.Gauge("aec_weight_version", "Newest weight version", tag_keys=run)
+        self.loss = metrics.Gauge("aec_loss", "Latest loss per pathway/scale and critic", tag_keys=run + ("loss",))
+        self.train_error = metrics.Gauge("aec_train_error", "Absolute error at episode end (epsilon-greedy), "
+                                         "px or px/iteration", tag_keys=run + ("joint", "worker"))
+        self.test_error = metrics.Gauge("aec_test_error", "SPEC 9 test error, px or px/iteration",
+                                        tag_keys=run + ("joint",))
+        self.rate = metrics.Gauge("aec_throughput", "Per second over the last 30 s", tag_keys=run + ("kind",))
+
+    def on_push(self, worker: int, reason: str, staleness: int, version: int, summary: dict,
+                rates: dict[str, float]) -> None:
+        if reason != "applied":
+            self.dropped.inc(1, tags={**self.tags, "reason": reason})
+            return
+        w = str(worker)
+        self.episodes.inc(1, tags={**self.tags, "worker": w})
+        self.applied.inc(1, tags=self.tags)
+        self.staleness.observe(staleness, tags=self.tags)
+        self.version.set(version, tags=self.tags)
+        for key, value in summary.items():
+            if key.startswith("losses/ae_") or key.startswith("losses/critic_"):
+                self.loss.set(value, tags={**self.tags, "loss": key[len("losses/"):]})
+        for j in JOINTS:
+            if f"errors/train_{j}" in summary:
+                self.train_error.set(summary[f"errors/train_{j}"], tags={**self.tags, "joint": j, "worker": w})
+        for kind, value in rates.items():
+            self.rate.set(value, tags={**self.tags, "kind": kind})
+
+    def on_test(self, result: dict) -> None:
+        for j in JOINTS:
+            self.test_error.set(result[j], tags={**self.tags, "joint": j})

@@ -1,0 +1,96 @@
+"""Show the status of a running aec_dist launch over gRPC.
+
+    python -m aec_dist.status [--address HOST:PORT] [--watch [--interval S]] [--json]
+
+A readable table (the run, its workers, errors, throughput), or with --json one JSON
+object per status (for scripts; with --watch, one per line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import grpc
+from google.protobuf.json_format import MessageToDict
+
+from aec_dist.sim.head import JOINTS
+from aec_dist.v1 import status_pb2 as pb
+from aec_dist.v1 import status_pb2_grpc as pb_grpc
+
+
+def table(s: pb.Status) -> str:
+    lines = [f"run {s.run_id or '-'}  state {s.state}" + (f" ({s.stop_reason})" if s.stop_reason else "")
+             + f"  as of {time.strftime('%H:%M:%S', time.localtime(s.updated_at)) if s.updated_at else '-'}"]
+    target = s.episodes_target or "inf"
+    dropped = ", ".join(f"{k} {v}" for k, v in sorted(s.updates_dropped.items()) if v) or "none"
+    lines += [
+        f"episodes {s.episodes}/{target}   weight version {s.weight_version}   updates applied "
+        f"{s.updates_applied}, dropped: {dropped}",
+        f"throughput {s.throughput.episodes_per_s:.2f} episodes/s, {s.throughput.updates_per_s:.2f} updates/s   "
+        f"staleness mean {s.staleness.mean:.2f}, max {s.staleness.max} (bound {s.staleness.bound})   "
+        f"server restarts {s.server_restarts}",
+    ]
+    t = s.latest_test
+    lines.append("test error (px, px/iteration): " + ("  ".join(f"{j} {getattr(t, j):.3f}" for j in JOINTS)
+                 + f"  at episode {t.episode} (version {t.version})" if t.available else "not measured yet"))
+    train = [f"{j} {s.latest[f'errors/train_{j}']:.2f}" for j in JOINTS if f"errors/train_{j}" in s.latest]
+    if train:
+        lines.append("train error at episode end (eps-greedy, last 20): " + "  ".join(train))
+    losses = [(k[len("losses/"):], v) for k, v in sorted(s.latest.items()) if k.startswith("losses/ae_")
+              or k.startswith("losses/critic_")]
+    if losses:
+        lines.append("losses: " + "  ".join(f"{k} {v:.4f}" for k, v in losses))
+    if s.last_checkpoint.path:
+        lines.append(f"checkpoint {s.last_checkpoint.path} (version {s.last_checkpoint.version})")
+    if s.workers:
+        lines.append(f"{'worker':>6} {'state':8} {'episodes':>8} {'staleness':>9} {'heartbeat':>9} {'restarts':>8}  node")
+        for w in s.workers:
+            lines.append(f"{w.index:6d} {w.state:8} {w.episodes:8d} {w.last_staleness:9d} "
+                         f"{w.heartbeat_age_s:8.1f}s {w.restarts:8d}  {w.node_id[:12]}")
+    return "\n".join(lines)
+
+
+def show(s: pb.Status, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(MessageToDict(s, preserving_proto_field_name=True, always_print_fields_with_no_presence=True)),
+              flush=True)
+    else:
+        print(table(s) + "\n", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m aec_dist.status", description=__doc__.splitlines()[0])
+    parser.add_argument("--address", default="127.0.0.1:50051", help="the launch's --grpc-address")
+    parser.add_argument("--watch", action="store_true", help="keep printing each change")
+    parser.add_argument("--interval", type=float, default=0.0,
+                        help="with --watch: print every this many seconds instead of on change")
+    parser.add_argument("--json", action="store_true", help="JSON instead of a table")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the run to answer")
+    args = parser.parse_args(argv)
+    if args.interval < 0:
+        parser.error("--interval must be >= 0")
+    with grpc.insecure_channel(args.address) as channel:
+        stub = pb_grpc.StatusServiceStub(channel)
+        try:
+            if args.watch:
+                for status in stub.WatchStatus(pb.WatchStatusRequest(interval_s=args.interval)):
+                    show(status, args.json)
+            else:
+                show(stub.GetStatus(pb.GetStatusRequest(), timeout=args.timeout), args.json)
+        except grpc.RpcError as e:
+            if e.code() == grpc.StatusCode.UNAVAILABLE:
+                print(f"error: no aec_dist run answers at {args.address} (is a launch running there?)",
+                      file=sys.stderr)
+            else:
+                print(f"error: {e.code().name}: {e.details()}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

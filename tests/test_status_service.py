@@ -1,0 +1,229 @@
+"""The gRPC status service, CLI and Ray metrics: a real server and real clients on
+loopback, during a short real training run on a `ray start` cluster."""
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import grpc
+import pytest
+import ray
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+from aec_dist.learner import checkpoint
+from aec_dist.v1 import status_pb2 as pb
+from aec_dist.v1 import status_pb2_grpc as pb_grpc
+from tests.ray_helpers import Cluster, free_port, launch, start_launch, tiny, wait_for
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    c = Cluster(tmp_path_factory.mktemp("ray"), dashboard=True)
+    ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
+    yield c
+    ray.shutdown()
+    c.stop()
+
+
+@pytest.fixture(scope="module")
+def run(cluster, tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("launch")
+    address = f"127.0.0.1:{free_port()}"
+    flags = [a for a in tiny() if a not in ("--grpc-address",) and not a.startswith("127.0.0.1:")]
+    proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "10",
+                         "--checkpoint-every", "1000", "--run-dir", "run", *flags, "--grpc-address", address],
+                        cwd=cwd)
+    channel = grpc.insecure_channel(address)
+    stub = pb_grpc.StatusServiceStub(channel)
+    wait_for(lambda: _try(lambda: stub.GetStatus(pb.GetStatusRequest(), timeout=2).state == "running"), 120,
+             what="the run to start")
+    token = (cwd / "run" / "grpc_token").read_text().strip()
+    yield {"proc": proc, "cwd": cwd, "address": address, "stub": stub, "channel": channel, "token": token}
+    channel.close()
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
+
+
+def _try(fn):
+    try:
+        return fn()
+    except grpc.RpcError:
+        return False
+
+
+def auth(token):
+    return [("authorization", f"Bearer {token}")]
+
+
+def test_status_moves_and_agrees_with_the_parameter_server(run):
+    stub = run["stub"]
+    first = stub.GetStatus(pb.GetStatusRequest())
+    later = wait_for(lambda: (s := stub.GetStatus(pb.GetStatusRequest())).episodes >= first.episodes + 5 and s, 120,
+                     what="episodes to move")
+    server = ray.get(ray.get_actor(f"aec-param-server-{later.run_id}").status.remote())
+    assert later.run_id == server["run_id"] and later.server_incarnation == server["incarnation"]
+    assert later.weight_version <= server["version"] and later.episodes <= server["counters"]["episodes"]
+    assert later.updates_applied == later.weight_version
+    assert sorted(w.index for w in later.workers) == [0, 1] and all(w.state == "running" for w in later.workers)
+    assert later.throughput.episodes_per_s > 0 and later.staleness.bound == 8
+    assert "losses/ae_parvo" in later.latest and "errors/train_vergence" in later.latest
+    assert later.config["workers"] == "2" and later.episodes_target == 0
+
+
+def test_watch_delivers_updates(run):
+    stream = run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0))
+    versions = []
+    for status in stream:
+        versions.append(status.weight_version)
+        if len(versions) == 4:
+            break
+    stream.cancel()
+    assert versions == sorted(versions) and versions[-1] > versions[0]
+    timed = run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0.3))
+    start = time.time()
+    assert len([s for _, s in zip(range(3), timed)]) == 3 and time.time() - start < 5
+    timed.cancel()
+
+
+def test_many_watchers_do_not_starve_unary_calls(run):
+    streams = [run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)) for _ in range(60)]
+    def consume(stream):
+        try:
+            for _ in stream:
+                pass
+        except grpc.RpcError:  # cancelled below
+            pass
+
+    consumers = [threading.Thread(target=consume, args=(s,), daemon=True) for s in streams]
+    for t in consumers:
+        t.start()
+    try:
+        time.sleep(1.0)
+        start = time.time()
+        for _ in range(5):
+            run["stub"].GetStatus(pb.GetStatusRequest(), timeout=5)
+        assert (time.time() - start) / 5 < 0.5
+    finally:
+        for s in streams:
+            s.cancel()
+
+
+def test_health_and_reflection(run):
+    health = health_pb2_grpc.HealthStub(run["channel"])
+    for service in ("", "aec_dist.v1.StatusService"):
+        assert health.Check(health_pb2.HealthCheckRequest(service=service)).status == \
+            health_pb2.HealthCheckResponse.SERVING
+    db = ProtoReflectionDescriptorDatabase(run["channel"])
+    assert "aec_dist.v1.StatusService" in db.get_services()
+    proto = db.FindFileContainingSymbol("aec_dist.v1.Status")
+    assert proto.package == "aec_dist.v1"
+
+
+def test_malformed_requests_are_invalid_argument(run):
+    stub = run["stub"]
+    with pytest.raises(grpc.RpcError) as e:
+        next(stub.WatchStatus(pb.WatchStatusRequest(interval_s=-1)))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:
+        next(stub.WatchStatus(pb.WatchStatusRequest(interval_s=float("nan"))))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:
+        stub.GetHistory(pb.GetHistoryRequest(max_points=-3))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:
+        stub.StopRun(pb.StopRunRequest(reason="x" * 300), metadata=auth(run["token"]))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    # a request that is not the message at all: undecodable bytes
+    raw = run["channel"].unary_unary("/aec_dist.v1.StatusService/GetHistory", request_serializer=None,
+                                     response_deserializer=None)
+    with pytest.raises(grpc.RpcError) as e:
+        raw(b"\xff\xff\xff\xff")
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert run["stub"].GetStatus(pb.GetStatusRequest()).state == "running"  # still serving
+
+
+def test_control_needs_the_token(run):
+    stub = run["stub"]
+    for metadata in (None, auth("wrong"), [("authorization", run["token"])]):
+        for call, request in ((stub.RequestCheckpoint, pb.RequestCheckpointRequest()), (stub.StopRun, pb.StopRunRequest())):
+            with pytest.raises(grpc.RpcError) as e:
+                call(request, metadata=metadata)
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    mode = stat.S_IMODE(os.stat(run["cwd"] / "run" / "grpc_token").st_mode)
+    assert mode == 0o600
+    assert stub.GetStatus(pb.GetStatusRequest()).state == "running"  # refused calls changed nothing
+
+
+def test_request_checkpoint_gives_a_loadable_checkpoint(run):
+    info = run["stub"].RequestCheckpoint(pb.RequestCheckpointRequest(), metadata=auth(run["token"]))
+    ckpt = checkpoint.load(info.path)
+    assert ckpt.version == info.version > 0 and info.time > 0
+
+
+def test_history_has_the_curves(run):
+    stub = run["stub"]
+    wait_for(lambda: stub.GetStatus(pb.GetStatusRequest()).episodes >= 55 and
+             stub.GetStatus(pb.GetStatusRequest()).latest_test.available, 240, what="50 episodes and a test")
+    history = stub.GetHistory(pb.GetHistoryRequest())
+    assert history.tests and all(t.available for t in history.tests)
+    assert history.losses and "losses/ae_magno" in history.losses[0].values
+    assert history.losses[0].episode >= 50
+
+
+def test_status_cli(run):
+    out = subprocess.run([sys.executable, "-m", "aec_dist.status", "--address", run["address"], "--json"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert data["state"] == "running" and len(data["workers"]) == 2
+    out = subprocess.run([sys.executable, "-m", "aec_dist.status", "--address", run["address"]],
+                         capture_output=True, text=True, timeout=30)
+    assert "weight version" in out.stdout and "worker" in out.stdout and "test error" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "aec_dist.status", "--address", f"127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 1 and "no aec_dist run answers" in out.stderr
+
+
+def test_a_second_launch_on_the_same_port_fails_clearly(run, cluster, tmp_path):
+    out = launch(["--address", cluster.address, "--workers", "1", "--episodes", "5", "--run-dir", "other",
+                  "--grpc-address", run["address"]], cwd=tmp_path, timeout=60)
+    assert out.returncode == 2 and "cannot serve gRPC on " + run["address"] in out.stderr
+    assert run["stub"].GetStatus(pb.GetStatusRequest()).state == "running"
+
+
+def test_prometheus_endpoint_carries_the_application_metrics(run):
+    node = next(n for n in ray.nodes() if n["Alive"])
+    url = f"http://{node['NodeManagerAddress']}:{node['MetricsExportPort']}/metrics"
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(url, timeout=10)
+    assert e.value.code == 401  # Ray's token auth guards it
+    token = open(os.path.expanduser("~/.ray/auth_token")).read().strip()
+    request = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
+    run_id = run["stub"].GetStatus(pb.GetStatusRequest()).run_id
+
+    def scraped():
+        text = urllib.request.urlopen(request, timeout=10).read().decode()
+        # Ray's OpenTelemetry exporter names them ray_<name>[_<unit>][_total|_bucket]
+        return all(f"ray_aec_{name}" in text for name in ("episodes", "updates_applied", "gradient_staleness",
+                                                          "loss", "test_error", "train_error", "throughput",
+                                                          "weight_version")) and text
+
+    text = wait_for(scraped, 120, interval=2, what="application metrics on the node's endpoint")
+    assert f'run="{run_id}"' in text and 'worker="0"' in text and 'loss="ae_parvo"' in text
+    assert 'joint="vergence"' in text
+
+
+def test_stop_run_ends_the_run_cleanly(run):
+    response = run["stub"].StopRun(pb.StopRunRequest(reason="test over"), metadata=auth(run["token"]))
+    assert response.accepted
+    out, _ = run["proc"].communicate(timeout=90)
+    assert run["proc"].returncode == 0, out
+    assert "stopped by StopRun: test over" in out
