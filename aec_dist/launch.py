@@ -101,6 +101,8 @@ class Launcher:
         self.server = self.evaluator = self.placement_group = None
         self.workers: list = []
         self.runs: list = []
+        self.losses: dict[int, str] = {}
+        """Why each worker was last lost (kept after Ray reschedules it)."""
 
     # --- start ---
     def start(self) -> None:
@@ -146,6 +148,18 @@ class Launcher:
         import ray
 
         status = ray.get(self.server.status.remote(), timeout=60)
+        alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+        for i, w in status["workers"].items():
+            if w.get("node") and w["node"] not in alive:  # reported at once, not after the heartbeat timeout
+                w["state"] = "lost"
+                if self.losses.get(i, "").split(" at ")[0] != f"its node {w['node'][:12]} died":
+                    self.losses[i] = f"its node {w['node'][:12]} died at {time.strftime('%H:%M:%S')}"
+                    print(f"worker {i} lost: {self.losses[i]}", flush=True)
+            elif w["state"] == "lost" and not self.losses.get(i, "").startswith("no heartbeat"):
+                self.losses[i] = f"no heartbeat for {w['heartbeat_age_s']:.0f} s at {time.strftime('%H:%M:%S')}"
+                print(f"worker {i} lost: {self.losses[i]}", flush=True)
+            if i in self.losses:
+                w["last_loss"] = self.losses[i]
         with self._lock:
             self.status, self.status_time = status, time.time()
         done, _ = ray.wait(self.runs, num_returns=len(self.runs), timeout=0)
@@ -235,12 +249,15 @@ def progress_line(status: dict, elapsed: float) -> str:
     dropped = sum(v for k, v in c.items() if k.startswith("dropped_"))
     workers = status["workers"]
     running = sum(1 for w in workers.values() if w["state"] == "running")
+    lost = [f"worker {i} lost ({w.get('last_loss', 'no heartbeat')})" for i, w in workers.items()
+            if w["state"] == "lost"]
     test = status.get("tests")
     test_text = ("test@{} ".format(test["step"]) + " ".join(f"{j} {test[f'errors/test_{j}']:.2f}" for j in JOINTS)
                  if test else "test: pending")
     return (f"[{elapsed / 60:6.1f} min] episodes {c['episodes']}/{target} ({t['episodes_per_s']:.2f}/s)  "
             f"version {status['version']} ({t['updates_per_s']:.2f} updates/s, {dropped} dropped)  "
-            f"staleness mean {s['mean']:.2f} max {s['max']}  {test_text}  workers {running}/{len(workers)} running")
+            f"staleness mean {s['mean']:.2f} max {s['max']}  {test_text}  workers {running}/{len(workers)} running"
+            + (": " + ", ".join(lost) if lost else ""))
 
 
 def main(argv: list[str] | None = None) -> int:

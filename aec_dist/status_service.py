@@ -80,7 +80,7 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
         msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
                         episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),
                         last_heartbeat=w.get("last_heartbeat", 0.0), heartbeat_age_s=w.get("heartbeat_age_s", 0.0),
-                        restarts=w.get("restarts", 0))
+                        restarts=w.get("restarts", 0), last_loss=w.get("last_loss", ""))
     msg.throughput.episodes_per_s = snap["throughput"]["episodes_per_s"]
     msg.throughput.updates_per_s = snap["throughput"]["updates_per_s"]
     msg.latest.update({k: float(v) for k, v in snap["latest"].items() if isinstance(v, (int, float))})

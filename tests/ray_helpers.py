@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,16 +35,24 @@ def ensure_ray_token() -> None:
 
 
 def ray_cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    """The `ray` CLI of this environment, with its bin folder first on PATH (as in an
+    activated venv), so the `python` of jobs and nodes is this environment's."""
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
     return subprocess.run([sys.executable, "-m", "ray.scripts.scripts", *args], capture_output=True, text=True,
-                          **kwargs)
+                          env=env, **kwargs)
+
+
+def short_temp_dir(prefix: str) -> Path:
+    """Ray's socket paths must stay under 107 bytes: pytest's tmp paths are too long."""
+    return Path(tempfile.mkdtemp(prefix=prefix, dir="/tmp"))
 
 
 class Cluster:
     """A head node started with `ray start`, stopped with `ray stop` (its own temp dir and ports)."""
 
-    def __init__(self, tmp: Path, num_cpus: int = 2, dashboard: bool = False):
+    def __init__(self, num_cpus: int = 2, dashboard: bool = False):
         ensure_ray_token()
-        self.tmp = tmp
+        self.tmp = tmp = short_temp_dir("aec_ray_")
         self.port = free_port()
         self.dashboard_port = free_port()
         out = ray_cli("start", "--head", f"--num-cpus={num_cpus}", f"--port={self.port}",
@@ -55,6 +65,7 @@ class Cluster:
 
     def stop(self) -> None:
         ray_cli("stop", "--force")
+        shutil.rmtree(self.tmp, ignore_errors=True)
 
 
 def launch(args: list[str], cwd: Path, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:

@@ -14,8 +14,8 @@ from tests.ray_helpers import Cluster, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    c = Cluster(tmp_path_factory.mktemp("ray"))
+def cluster():
+    c = Cluster()
     ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
     yield c
     ray.shutdown()

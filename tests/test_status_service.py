@@ -24,8 +24,8 @@ from tests.ray_helpers import Cluster, free_port, launch, start_launch, tiny, wa
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    c = Cluster(tmp_path_factory.mktemp("ray"), dashboard=True)
+def cluster():
+    c = Cluster(dashboard=True)
     ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
     yield c
     ray.shutdown()

@@ -78,7 +78,7 @@ class Status(_message.Message):
     def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ...) -> None: ...
 
 class WorkerStatus(_message.Message):
-    __slots__ = ("index", "state", "node_id", "pid", "episodes", "last_staleness", "last_heartbeat", "heartbeat_age_s", "restarts")
+    __slots__ = ("index", "state", "node_id", "pid", "episodes", "last_staleness", "last_heartbeat", "heartbeat_age_s", "restarts", "last_loss")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     NODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -88,6 +88,7 @@ class WorkerStatus(_message.Message):
     LAST_HEARTBEAT_FIELD_NUMBER: _ClassVar[int]
     HEARTBEAT_AGE_S_FIELD_NUMBER: _ClassVar[int]
     RESTARTS_FIELD_NUMBER: _ClassVar[int]
+    LAST_LOSS_FIELD_NUMBER: _ClassVar[int]
     index: int
     state: str
     node_id: str
@@ -97,7 +98,8 @@ class WorkerStatus(_message.Message):
     last_heartbeat: float
     heartbeat_age_s: float
     restarts: int
-    def __init__(self, index: _Optional[int] = ..., state: _Optional[str] = ..., node_id: _Optional[str] = ..., pid: _Optional[int] = ..., episodes: _Optional[int] = ..., last_staleness: _Optional[int] = ..., last_heartbeat: _Optional[float] = ..., heartbeat_age_s: _Optional[float] = ..., restarts: _Optional[int] = ...) -> None: ...
+    last_loss: str
+    def __init__(self, index: _Optional[int] = ..., state: _Optional[str] = ..., node_id: _Optional[str] = ..., pid: _Optional[int] = ..., episodes: _Optional[int] = ..., last_staleness: _Optional[int] = ..., last_heartbeat: _Optional[float] = ..., heartbeat_age_s: _Optional[float] = ..., restarts: _Optional[int] = ..., last_loss: _Optional[str] = ...) -> None: ...
 
 class Throughput(_message.Message):
     __slots__ = ("episodes_per_s", "updates_per_s")

@@ -1,0 +1,306 @@
+"""Evaluation report: the paper's figures and numbers from a checkpoint or a run directory.
+
+    python -m aec_dist.evaluate CHECKPOINT_OR_RUN_DIR --out DIR [--stimuli DIR]
+                                [--runs RUN_DIR ...] [--n-stimuli N]
+
+Runs the SPEC §9 protocol on the checkpoint's weights (test error, controlled-error set,
+behaviour set, and the controlled-error set again with random weights) and writes PNG
+figures with the numbers behind each as JSON, plus index.html. Training curves come
+from the run directory's metrics.jsonl, and from every --runs directory (runs with the
+same reward are grouped: mean and spread over their seeds). --stimuli evaluates on the
+images of any folder instead of the built-in test set (generalisation to unseen images).
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aec_dist.config import Config
+from aec_dist.learner import checkpoint, evaluation
+from aec_dist.learner.agent import Agent
+from aec_dist.learner.networks import AECNet, init_weights
+from aec_dist.logs import read_jsonl
+from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.head import ACTIONS, JOINTS
+from aec_dist.sim.stimuli import StimulusError, StimulusSet
+
+UNITS = {"pan": "px/iteration", "tilt": "px/iteration", "vergence": "px"}
+
+
+class Progress:
+    def __init__(self, what: str):
+        self.what, self.start, self.last = what, time.time(), 0.0
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.time()
+        if now - self.last >= 2 or done == total:
+            self.last = now
+            print(f"  {self.what}: {done}/{total} ({now - self.start:.0f} s)", flush=True)
+
+
+def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int) -> dict:
+    """All of SPEC §9 for these weights, and the controlled-error set of random weights."""
+    env = BinocularHeadEnv(config)
+    net = AECNet()
+    net.set_flat(weights)
+    agent = Agent(net, config.precision)
+    d = config.eval_distance
+    try:
+        print("test error", flush=True)
+        test = evaluation.test_error(env, agent, n_stimuli=n_stimuli, distance=d, progress=Progress("test error"))
+        print("controlled-error set", flush=True)
+        controlled = evaluation.controlled_error_set(env, agent, n_stimuli=n_stimuli, distance=d,
+                                                     progress=Progress("controlled errors"))
+        print("behaviour set", flush=True)
+        behaviour = evaluation.behaviour_set(env, agent, n_stimuli=n_stimuli, distance=d,
+                                             progress=Progress("behaviour"))
+        print("random-weight baseline", flush=True)
+        random_net, _ = init_weights(config.seed + 1_000)
+        random = evaluation.controlled_error_set(env, Agent(random_net), n_stimuli=n_stimuli, distance=d,
+                                                 progress=Progress("random weights"))
+    finally:
+        env.close()
+    return {"test_error": test, "controlled": controlled, "behaviour": behaviour, "random_controlled": random}
+
+
+def policy_probabilities(controlled: dict) -> dict:
+    """P(action | error) per joint: the share of test stimuli whose greedy action it is."""
+    out = {"errors": controlled["errors"], "actions": controlled["actions"],
+           "method": "greedy action counted over the test stimuli"}
+    for joint in JOINTS:
+        greedy = np.array(controlled[joint]["greedy_action_index"])  # (stimuli, errors)
+        counts = np.stack([(greedy == a).sum(axis=0) for a in range(len(ACTIONS))])  # (actions, errors)
+        out[joint] = (counts / greedy.shape[0]).tolist()
+    return out
+
+
+def training_curves(run_dirs: list[Path]) -> dict:
+    """Per reward: episodes, the epsilon-greedy error at episode end (means over blocks of
+    100 episodes) and the test errors, mean and spread over the runs (seeds)."""
+    groups: dict[str, list[dict]] = {}
+    for run_dir in run_dirs:
+        log = run_dir / "metrics.jsonl"
+        if not log.is_file():
+            continue
+        config = _run_config(run_dir)
+        records = list(read_jsonl(log))
+        train = [r for r in records if r.get("applied", True) and "errors/train_pan" in r]
+        tests = [r for r in records if "errors/test_pan" in r]
+        block = 100
+        curve = {"run": str(run_dir), "seed": config.get("seed"),
+                 "train_episode": [train[min(i + block, len(train)) - 1]["step"] for i in range(0, len(train), block)],
+                 "test_episode": [r["step"] for r in tests]}
+        for j in JOINTS:
+            curve[f"train_{j}"] = [float(np.mean([r[f"errors/train_{j}"] for r in train[i:i + block]]))
+                                   for i in range(0, len(train), block)]
+            curve[f"test_{j}"] = [r[f"errors/test_{j}"] for r in tests]
+        groups.setdefault(str(config.get("reward", "?")), []).append(curve)
+    out = {}
+    for reward, curves in groups.items():
+        summary: dict = {"runs": curves}
+        for kind in ("train", "test"):
+            n = min(len(c[f"{kind}_episode"]) for c in curves)
+            summary[f"{kind}_episode"] = curves[0][f"{kind}_episode"][:n]
+            for j in JOINTS:
+                values = np.array([c[f"{kind}_{j}"][:n] for c in curves])
+                summary[f"{kind}_{j}_mean"] = values.mean(axis=0).tolist()
+                summary[f"{kind}_{j}_std"] = values.std(axis=0).tolist()
+        summary["episodes_to_subpixel"] = _episodes_to_subpixel(summary)
+        out[reward] = summary
+    return out
+
+
+def _run_config(run_dir: Path) -> dict:
+    if (run_dir / "run.json").is_file():
+        return json.loads((run_dir / "run.json").read_text()).get("config", {})
+    try:
+        return checkpoint.load(run_dir).config.to_dict()
+    except checkpoint.CheckpointError:
+        return {}
+
+
+def _episodes_to_subpixel(summary: dict) -> dict:
+    """Per joint and for all: the first tested episode from which the mean test error stays < 1."""
+    episodes = summary["test_episode"]
+    result = {}
+    for name, values in [(j, summary[f"test_{j}_mean"]) for j in JOINTS] + [
+            ("all", [max(v) for v in zip(*(summary[f"test_{j}_mean"] for j in JOINTS))] if episodes else [])]:
+        first = None
+        for e, v in zip(episodes, values):
+            first = (first if first is not None else e) if v < 1 else None
+        result[name] = first
+    return result
+
+
+def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
+    """Every figure as a PNG; returns {file name: caption}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures: dict[str, str] = {}
+    controlled, random = results["controlled"], results["random_controlled"]
+    errors = np.array(controlled["errors"])
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+    for ax, j in zip(axes, JOINTS):
+        recon = np.array(controlled[j]["recon"])
+        for row in recon:
+            ax.plot(errors, row, color="tab:blue", lw=0.6, alpha=0.6)
+        ax.plot(errors, recon.mean(axis=0), color="tab:red", lw=2, label="mean over stimuli")
+        ax.plot(errors, np.array(random[j]["recon"]).mean(axis=0), color="k", ls="--", label="random weights")
+        ax.set_xlabel(f"{j} error ({UNITS[j]})")
+        ax.set_ylabel(f"{controlled[j]['pathway']} reconstruction error (MSE)")
+        ax.set_title(j)
+    axes[0].legend()
+    _save(fig, out / "reconstruction_vs_error.png", figures,
+          "Reconstruction error (mean of both scales) against each joint's error, one blue curve per test "
+          "stimulus, their mean in red, random weights dashed: V-shaped after training, flat before.")
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+    for ax, j in zip(axes, JOINTS):
+        for scale, style in (("fine", "-"), ("coarse", "--")):
+            ax.plot(errors, np.array(controlled[j][f"recon_{scale}"]).mean(axis=0), style, label=f"{scale} scale")
+            ax.plot(errors, np.array(random[j][f"recon_{scale}"]).mean(axis=0), style, color="gray",
+                    label=f"{scale}, random weights")
+        ax.set_xlabel(f"{j} error ({UNITS[j]})")
+        ax.set_ylabel("reconstruction error (MSE)")
+        ax.set_title(j)
+    axes[0].legend(fontsize=8)
+    _save(fig, out / "reconstruction_by_scale.png", figures,
+          "Mean reconstruction error of each scale (fine: 9 deg, coarse: 27 deg) against each joint's error.")
+
+    policy = policy_probabilities(controlled)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+    for ax, j in zip(axes, JOINTS):
+        image = ax.imshow(np.array(policy[j]), origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=1,
+                          extent=[errors[0] - 0.25, errors[-1] + 0.25, -0.5, len(ACTIONS) - 0.5])
+        ax.set_yticks(range(len(ACTIONS)), [f"{a:g}" for a in ACTIONS])
+        ax.set_xlabel(f"{j} error ({UNITS[j]})")
+        ax.set_ylabel("action (px)" if j == "vergence" else "action (px/iteration^2)")
+        ax.set_title(j)
+    fig.colorbar(image, ax=axes, label="P(action): share of stimuli choosing it greedily")
+    _save(fig, out / "policy.png", figures,
+          "Policy: probability of each action against the joint's error (greedy action counted over the test "
+          "stimuli); a diagonal means the error is compensated.")
+
+    behaviour = results["behaviour"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+    for ax, j in zip(axes, JOINTS):
+        traj = np.array(behaviour["trajectories"][j])  # (starts, stimuli, iterations + 1)
+        t = np.arange(traj.shape[2])
+        for s, start in enumerate(behaviour["starts"]):
+            ax.plot(t, traj[s].mean(axis=0), lw=0.7, color=matplotlib.colormaps["coolwarm"]((start + 4) / 8))
+        absolute = np.abs(traj).reshape(-1, traj.shape[2])
+        mean, std = absolute.mean(axis=0), absolute.std(axis=0)
+        ax.plot(t, mean, color="k", lw=2, label="mean |error| over all starts")
+        ax.fill_between(t, mean - std, mean + std, color="k", alpha=0.15, label="+-1 std")
+        ax.axhline(0, color="gray", lw=0.5)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(f"{j} error ({UNITS[j]})")
+        ax.set_title(j)
+    axes[0].legend(fontsize=8)
+    _save(fig, out / "behaviour.png", figures,
+          "Behaviour: each joint's error over 20 greedy iterations from every start in [-4, 4] (step 0.5; thin "
+          "lines: mean per start, blue negative to red positive), mean absolute error +- std in black.")
+
+    if curves:
+        fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex=True, layout="constrained")
+        for reward, c in curves.items():
+            for col, j in enumerate(JOINTS):
+                for row, kind in enumerate(("train", "test")):
+                    x, m, s = (np.array(c[f"{kind}_episode"]), np.array(c[f"{kind}_{j}_mean"]),
+                               np.array(c[f"{kind}_{j}_std"]))
+                    if not len(x):
+                        continue
+                    ax = axes[row, col]
+                    ax.plot(x, m, label=f'reward "{reward}" ({len(c["runs"])} run(s))')
+                    ax.fill_between(x, np.maximum(m - s, 1e-3), m + s, alpha=0.2)
+                    ax.set_yscale("log")
+                    ax.axhline(1.0, color="k", lw=0.6, ls="--")
+                    ax.set_ylabel(f"{j} {'end-of-episode error (eps-greedy)' if kind == 'train' else 'test error'}"
+                                  f"\n({UNITS[j]})", fontsize=8)
+        for ax in axes[1]:
+            ax.set_xlabel("episode")
+        axes[0, 0].legend(fontsize=8)
+        _save(fig, out / "training_curves.png", figures,
+              "Training: top, the absolute error at the end of each episode under epsilon-greedy (means over 100 "
+              "episodes); bottom, the SPEC 9 test error; mean and spread over runs of each reward.")
+    return figures
+
+
+def _save(fig, path: Path, figures: dict, caption: str) -> None:
+    fig.savefig(path, dpi=80)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    figures[path.name] = caption
+
+
+def write_index(out: Path, figures: dict[str, str], results: dict, curves: dict, source: str) -> None:
+    test = results["test_error"]
+    rows = "".join(f"<tr><td>{j}</td><td>{test[j]:.3f} {UNITS[j]}</td></tr>" for j in JOINTS)
+    sub = "".join(f"<li>reward &quot;{html.escape(r)}&quot;: " + ", ".join(
+        f"{k} {v if v is not None else 'not reached'}" for k, v in c["episodes_to_subpixel"].items()) + "</li>"
+        for r, c in curves.items())
+    body = "".join(f'<figure><img src="{name}" width="100%"><figcaption>{html.escape(caption)}</figcaption></figure>'
+                   for name, caption in figures.items())
+    (out / "index.html").write_text(
+        f"<!doctype html><html><head><meta charset='utf-8'><title>aec_dist evaluation</title></head><body>"
+        f"<h1>aec_dist evaluation</h1><p>{html.escape(source)}; {test['n_stimuli']} test stimuli at "
+        f"{test['distance']} m.</p><h2>Test error (after {test['iterations']} greedy iterations from "
+        f"errors -4, -2, 2, 4)</h2><table>{rows}</table>"
+        + (f"<h2>Episodes to sub-pixel (first test from which all later ones are &lt; 1)</h2><ul>{sub}</ul>"
+           if curves else "") + f"{body}</body></html>\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m aec_dist.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("source", help="a checkpoint file, or a run directory holding checkpoint.pt")
+    parser.add_argument("--out", required=True, help="folder for the figures, JSON and index.html")
+    parser.add_argument("--stimuli", default=None, help="evaluate on this folder of images instead of the built-in set")
+    parser.add_argument("--runs", nargs="*", default=[], help="more run directories for the training curves")
+    parser.add_argument("--n-stimuli", type=int, default=None, help="test stimuli (default: the run's, 20)")
+    args = parser.parse_args(argv)
+    try:
+        ckpt = checkpoint.load(args.source, expected_layout=AECNet().layout)
+        config = ckpt.config.replace(tensorboard=False)
+        if args.stimuli is not None:
+            StimulusSet(args.stimuli)  # a bad folder fails now, naming the problem
+            config = config.replace(stimuli=args.stimuli)
+        if args.n_stimuli is not None:
+            config = config.replace(eval_stimuli=args.n_stimuli)
+    except (checkpoint.CheckpointError, StimulusError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    source = Path(args.source)
+    run_dirs = ([source] if source.is_dir() else [source.parent]) + [Path(r) for r in args.runs]
+    print(f"evaluating {source} (version {ckpt.version}) on {config.eval_stimuli} stimuli "
+          f"from {config.stimuli or 'the built-in set'}", flush=True)
+    results = run_protocol(config, ckpt.weights, config.eval_stimuli)
+    curves = training_curves(run_dirs)
+    for name, data in [("test_error", results["test_error"]), ("controlled_error_set", results["controlled"]),
+                       ("behaviour_set", results["behaviour"]), ("random_weights_controlled_error_set",
+                                                                 results["random_controlled"]),
+                       ("policy", policy_probabilities(results["controlled"])), ("training_curves", curves)]:
+        (out / f"{name}.json").write_text(json.dumps(data) + "\n")
+    figures = draw(results, curves, out)
+    write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}")
+    t = results["test_error"]
+    print("test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS))
+    print(f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,49 @@
+# A RayJob: a cluster made for one training run, removed when it ends (KubeRay >= 1.5.1).
+#   kubectl apply -f deploy/kuberay/rayjob.yaml
+#   kubectl logs -f job/aec-dist-train      # the launcher's progress
+apiVersion: ray.io/v1
+kind: RayJob
+metadata:
+  name: aec-dist-train
+spec:
+  entrypoint: >-
+    python -m aec_dist.launch --workers 8 --episodes 10000 --run-dir /home/ray/runs/rayjob
+    --grpc-address 0.0.0.0:50051
+  shutdownAfterJobFinishes: true
+  ttlSecondsAfterFinished: 600
+  rayClusterSpec:
+    rayVersion: "2.61.0"
+    authOptions:
+      mode: token
+    headGroupSpec:
+      rayStartParams:
+        dashboard-host: "0.0.0.0"
+        metrics-export-port: "8080"
+      template:
+        spec:
+          containers:
+            - name: ray-head
+              image: aec-dist:0.1.0
+              resources:
+                requests: {cpu: "2", memory: 8Gi}
+                limits: {cpu: "2", memory: 8Gi}
+              ports:
+                - {containerPort: 6379, name: gcs-server}
+                - {containerPort: 8265, name: dashboard}
+                - {containerPort: 8080, name: metrics}
+                - {containerPort: 50051, name: aec-status}
+    workerGroupSpecs:
+      - groupName: cpu
+        replicas: 2
+        minReplicas: 2
+        maxReplicas: 2
+        rayStartParams:
+          metrics-export-port: "8080"
+        template:
+          spec:
+            containers:
+              - name: ray-worker
+                image: aec-dist:0.1.0
+                resources:
+                  requests: {cpu: "4", memory: 8Gi}
+                  limits: {cpu: "4", memory: 8Gi}

@@ -1,0 +1,156 @@
+"""deploy/: manifests parse and run aec_dist; `ray job submit` and a two-node cluster for real."""
+
+import json
+import re
+import shlex
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import grpc
+import pytest
+import yaml
+
+from aec_dist.config import build_parser, config_from_args
+from aec_dist.v1 import status_pb2 as pb
+from aec_dist.v1 import status_pb2_grpc as pb_grpc
+from tests.ray_helpers import Cluster, free_port, ray_cli, short_temp_dir, start_launch, tiny, wait_for
+
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "deploy"
+IMAGE = re.search(r"-t (\S+) \.", (DEPLOY / "Dockerfile").read_text()).group(1)
+
+
+def launch_config(command: str):
+    """The Config a `python -m aec_dist.launch ...` command line would run with."""
+    words = shlex.split(command)
+    assert words[:3] == ["python", "-m", "aec_dist.launch"], command
+    parser = build_parser("launch", "")
+    return config_from_args(parser.parse_args(words[3:]), parser)
+
+
+def containers(spec: dict) -> list[dict]:
+    groups = [spec["headGroupSpec"], *spec["workerGroupSpecs"]]
+    return [c for g in groups for c in g["template"]["spec"]["containers"]]
+
+
+def test_dockerfile_installs_the_package_with_cpu_torch():
+    text = (DEPLOY / "Dockerfile").read_text()
+    assert text.startswith("#") and "FROM python:3.11" in text
+    assert 'pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu' in text
+    assert "RUN pip install ." in text and "COPY aec_dist ./aec_dist" in text
+    assert IMAGE == "aec-dist:0.1.0"
+
+
+def test_cluster_launcher_yaml():
+    cfg = yaml.safe_load((DEPLOY / "cluster.yaml").read_text())
+    assert cfg["head_node_type"] in cfg["available_node_types"] and len(cfg["available_node_types"]) >= 2
+    assert cfg["file_mounts"] == {"~/aec_dist": "."}
+    assert any("pip install -e ~/aec_dist" in c for c in cfg["setup_commands"])
+    assert any("torch==2.13.0" in c and "whl/cpu" in c for c in cfg["setup_commands"])
+    assert any(c.startswith("ray start --head") for c in cfg["head_start_ray_commands"])
+    assert any("ray start --address=$RAY_HEAD_IP:6379" in c for c in cfg["worker_start_ray_commands"])
+
+
+def test_kuberay_manifests_name_the_image_and_entrypoint():
+    cluster, service = yaml.safe_load_all((DEPLOY / "kuberay" / "raycluster.yaml").read_text())
+    assert cluster["kind"] == "RayCluster" and cluster["apiVersion"] == "ray.io/v1"
+    assert cluster["spec"]["authOptions"] == {"mode": "token"}
+    assert {c["image"] for c in containers(cluster["spec"])} == {IMAGE}
+    assert service["kind"] == "Service" and service["spec"]["ports"][0]["port"] == 50051
+    job = yaml.safe_load((DEPLOY / "kuberay" / "rayjob.yaml").read_text())
+    assert job["kind"] == "RayJob" and job["spec"]["rayClusterSpec"]["authOptions"] == {"mode": "token"}
+    assert {c["image"] for c in containers(job["spec"]["rayClusterSpec"])} == {IMAGE}
+    config = launch_config(job["spec"]["entrypoint"])  # every flag is a valid one
+    cpus = sum(int(c["resources"]["requests"]["cpu"]) * g.get("replicas", 1)
+               for g in job["spec"]["rayClusterSpec"]["workerGroupSpecs"]
+               for c in g["template"]["spec"]["containers"])
+    assert config.workers <= cpus and config.grpc_address.startswith("0.0.0.0:")
+
+
+def test_readme_commands_are_the_real_ones():
+    text = (DEPLOY / "README.md").read_text()
+    for command in ("ray up deploy/cluster.yaml", "ray job submit", "kubectl apply -f deploy/kuberay/raycluster.yaml",
+                    "kubectl apply -f deploy/kuberay/rayjob.yaml", "ray get-auth-token", "docker build -f deploy/Dockerfile"):
+        assert command in text, command
+    for line in text.splitlines():
+        if line.startswith("    ") and "-- python -m aec_dist.launch" in line:  # the code lines
+            launch_config(line.split("-- ", 1)[1].strip().rstrip("\\").strip())
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    c = Cluster(num_cpus=2, dashboard=True)
+    yield c
+    c.stop()
+
+
+def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
+    api = f"http://127.0.0.1:{cluster.dashboard_port}"
+    run_dir = tmp_path / "run"
+    out = ray_cli("job", "submit", "--address", api, "--working-dir", str(ROOT), "--submission-id", "aec-test",
+                  "--no-wait", "--", "python", "-m", "aec_dist.launch", "--workers", "2", "--episodes", "8",
+                  "--eval-every", "0", "--run-dir", str(run_dir), *tiny(), timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    def job_status() -> str:
+        out = ray_cli("job", "status", "--address", api, "aec-test")
+        return out.stdout + out.stderr  # the CLI reports through its logger, on stderr
+
+    final = wait_for(lambda: (text := job_status()) and re.search(r"succeeded|failed|stopped", text, re.I) and text,
+                     240, interval=2, what="the job to end")
+    assert re.search("succeeded", final, re.I), final
+    logs = ray_cli("job", "logs", "--address", api, "aec-test").stdout
+    assert "final test error" in logs and "episodes 8/8" in logs
+    assert (run_dir / "checkpoint.pt").is_file()
+
+
+def test_two_nodes_then_one(cluster, tmp_path):
+    """Workers spread over a head and a second node; the second node dies; training goes
+    on (the lost worker is reported, then rescheduled on the head's free CPU)."""
+    node2_dir = short_temp_dir("aec_node2_")
+    # Its own IP (a loopback alias), so that drivers on this machine attach to the head's
+    # raylet, as they would on a real second machine.
+    out = ray_cli("start", f"--address={cluster.address}", "--num-cpus=1", f"--temp-dir={node2_dir}",
+                  "--node-ip-address=127.0.0.2", "--disable-usage-stats")
+    assert out.returncode == 0, out.stdout + out.stderr
+    grpc_address = f"127.0.0.1:{free_port()}"
+    flags = [f for f in tiny() if not f.startswith("127.0.0.1:") and f != "--grpc-address"]
+    proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
+                         "--run-dir", "run", *flags, "--grpc-address", grpc_address], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address))
+
+    def status():
+        try:
+            return stub.GetStatus(pb.GetStatusRequest(), timeout=5)
+        except grpc.RpcError:
+            return None
+
+    try:
+        s = wait_for(lambda: (st := status()) and len(st.workers) == 2 and all(w.episodes >= 2 for w in st.workers)
+                     and st, 180, what="both workers training")
+        nodes = {w.node_id for w in s.workers}
+        assert len(nodes) == 2  # one worker on each node
+        listed = json.loads(ray_cli("list", "actors", "--address", f"http://127.0.0.1:{cluster.dashboard_port}",
+                                    "--format", "json", "--filter", "state=ALIVE").stdout)
+        workers = [a for a in listed if a["class_name"] == "SimulatorWorker" and s.run_id in a["name"]]
+        assert {a["node_id"] for a in workers} == nodes
+        node2 = next(n for n in nodes if n != next(a["node_id"] for a in listed if a["class_name"] == "ParameterServer"
+                                                   and s.run_id in a["name"]))
+        victim = next(w.index for w in s.workers if w.node_id == node2)
+        subprocess.run(["pkill", "-9", "-f", str(node2_dir)], check=False)  # the second node dies
+        def worker(st):
+            return next((w for w in st.workers if w.index == victim), None) if st else None
+
+        lost = wait_for(lambda: (st := status()) and worker(st) and f"its node {node2[:12]} died" in worker(st).last_loss
+                        and st, 90, what="the dead node's worker to be reported lost")
+        episodes_then = lost.episodes
+        back = wait_for(lambda: (st := status()) and worker(st).state == "running" and worker(st).node_id != node2
+                        and st.episodes > episodes_then + 5 and st, 240, what="training to go on")
+        assert worker(back).restarts >= 1 and proc.poll() is None
+        assert worker(back).last_loss == worker(lost).last_loss  # what happened stays visible
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=90)
+    assert proc.returncode == 0, out
+    assert f"worker {victim} lost: its node {node2[:12]} died" in out

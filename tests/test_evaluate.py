@@ -1,0 +1,88 @@
+"""`python -m aec_dist.evaluate` on a small real checkpoint made here."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from aec_dist import evaluate
+from aec_dist.config import Config
+from aec_dist.learner import evaluation
+from aec_dist.learner.agent import Agent
+from aec_dist.learner.networks import AECNet
+from aec_dist.learner.trainer import Trainer
+from aec_dist.logs import JsonlLogger
+from aec_dist.sim.env import BinocularHeadEnv
+
+FIGURES = ["reconstruction_vs_error.png", "reconstruction_by_scale.png", "policy.png", "behaviour.png",
+           "training_curves.png"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    logger = JsonlLogger(run / "metrics.jsonl")
+    trainer = Trainer(Config(seed=2, batch_size=20, buffer_size=100, eval_stimuli=1, eval_every=2,
+                             torch_threads=1), logger)
+    try:
+        trainer.run(episodes=4, progress=False)
+        trainer.save(run / "checkpoint.pt")
+    finally:
+        logger.close()
+        trainer.close()
+    return run
+
+
+@pytest.fixture(scope="module")
+def report(run_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "2"]) == 0
+    return out
+
+
+def test_every_figure_is_a_sensible_png(report):
+    for name in FIGURES:
+        path = report / name
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        with Image.open(path) as image:
+            width, height = image.size
+            assert width >= 600 and height >= 250, (name, image.size)
+            assert np.asarray(image.convert("L")).std() > 5  # not blank
+    index = (report / "index.html").read_text()
+    assert all(name in index for name in FIGURES) and "Test error" in index and "sub-pixel" in index
+
+
+def test_json_equals_the_protocol_functions(run_dir, report):
+    from aec_dist.learner import checkpoint
+
+    ckpt = checkpoint.load(run_dir)
+    config = ckpt.config.replace(eval_stimuli=2)
+    net = AECNet()
+    net.set_flat(ckpt.weights)
+    agent, env = Agent(net), BinocularHeadEnv(config)
+    try:
+        assert json.loads((report / "controlled_error_set.json").read_text()) == \
+            json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=2)))
+        assert json.loads((report / "test_error.json").read_text()) == \
+            json.loads(json.dumps(evaluation.test_error(env, agent, n_stimuli=2)))
+    finally:
+        env.close()
+    policy = json.loads((report / "policy.json").read_text())
+    assert np.allclose(np.array(policy["vergence"]).sum(axis=0), 1.0)  # a distribution per error
+    curves = json.loads((report / "training_curves.json").read_text())
+    assert curves["new"]["test_episode"] == [0, 2, 4]
+    behaviour = json.loads((report / "behaviour_set.json").read_text())
+    assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 2, 21)
+
+
+def test_bad_inputs_are_clear_errors(run_dir, tmp_path, capsys):
+    assert evaluate.main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o")]) == 2
+    assert "no checkpoint at" in capsys.readouterr().err
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes((run_dir / "checkpoint.pt").read_bytes()[:1000])
+    assert evaluate.main([str(corrupt), "--out", str(tmp_path / "o")]) == 2
+    assert "corrupt or truncated" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert evaluate.main([str(run_dir), "--out", str(tmp_path / "o"), "--stimuli", str(tmp_path / "empty")]) == 2
+    assert "holds no images" in capsys.readouterr().err
