@@ -72,7 +72,7 @@ class Config:
     batch_size: int = 200
     """Transitions per update, sampled uniformly from the buffer."""
     precision: Literal["fp32", "bf16"] = "fp32"
-    """Arithmetic of the autoencoder matrix products in updates (bf16 = autocast on CPU)."""
+    """Arithmetic of the autoencoder products in gradient computations (acting is always fp32)."""
     torch_threads: int = 1
     """Torch intra-op threads per process (each Ray worker asks for one CPU)."""
 

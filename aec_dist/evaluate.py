@@ -50,7 +50,7 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int) -> dict:
     env = BinocularHeadEnv(config)
     net = AECNet()
     net.set_flat(weights)
-    agent = Agent(net, config.precision)
+    agent = Agent(net)
     d = config.eval_distance
     try:
         print("test error", flush=True)

@@ -26,7 +26,7 @@ class Evaluator:
         self.config, self.server = config, ray.get_actor(server_name)
         self.env = BinocularHeadEnv(config)
         self.net = AECNet()
-        self.agent = Agent(self.net, config.precision)
+        self.agent = Agent(self.net)
 
     def evaluate(self) -> dict:
         """Test the newest weights, labelled with their version and the episode count."""

@@ -33,7 +33,7 @@ class SimulatorWorker:
         self.server = ray.get_actor(server_name)
         self.env = BinocularHeadEnv(config)
         self.net = AECNet()
-        self.agent = Agent(self.net, config.precision)
+        self.agent = Agent(self.net)
         self.buffer = ReplayBuffer(config.buffer_size)
         hello = ray.get(self.server.register.remote(index, ray.get_runtime_context().get_node_id(), os.getpid()))
         if hello["mirror"] is not None:  # a restarted worker keeps its experience

@@ -32,16 +32,18 @@ class Look:
 
 
 class Agent:
-    def __init__(self, net: AECNet, precision: str = "fp32"):
+    """Looks and acts in fp32 whatever the update's precision: the reward is a difference
+    of two reconstruction losses, small against bf16's resolution."""
+
+    def __init__(self, net: AECNet):
         self.net = net
-        self.precision = precision
 
     @torch.no_grad()
     def look(self, magno: np.ndarray) -> Look:
         """magno: (2, 12, 32, 32) uint8 for one observation, or (B, 2, 12, 32, 32)."""
         batched = magno.ndim == 5
         x = torch.from_numpy(magno if batched else magno[None])
-        codes, per_sample = autoencode(self.net, x, self.precision, per_sample=True)
+        codes, per_sample = autoencode(self.net, x)
         q = torch.stack([v for v in q_values(self.net, codes).values()], dim=1).numpy()
         losses = {k: v.numpy() for k, v in per_sample.items()}
         for pathway in ("parvo", "magno"):

@@ -39,7 +39,7 @@ class Trainer:
         self.rng = worker_rng(config.seed, 0)  # the same stream as distributed worker 0
         self.env = BinocularHeadEnv(config)
         self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli)
-        self.agent = Agent(self.net, config.precision)
+        self.agent = Agent(self.net)
         self.last_test: dict | None = None
 
     def train_episode(self) -> dict[str, float]:

@@ -38,7 +38,7 @@ def test_patch_autoencoder_equals_conv_formulation():
             assert codes[pathway][s].shape == (3, 49, ref_code.shape[1])
             got = codes[pathway][s].reshape(3, 7, 7, -1).permute(0, 3, 1, 2)
             torch.testing.assert_close(got, ref_code, rtol=1e-4, atol=1e-5)
-            torch.testing.assert_close(losses[f"{pathway}_{scale}"], ref_loss, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(losses[f"{pathway}_{scale}"].mean(), ref_loss, rtol=1e-5, atol=1e-6)
     assert codes["parvo"][0].shape[-1] == 24 and codes["magno"][0].shape[-1] == 48
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import Adam, compute_gradients, losses, total_loss
+from aec_dist.learner.update import Adam, compute_gradients
 from tests.learner.reference import reference_total_loss
 
 
@@ -16,27 +16,45 @@ def random_batch(rng, n=16):
 
 
 def test_gradients_equal_autograd_on_the_whole_loss():
+    """The hand-written GEMM backward against autograd through an independent conv model."""
     rng = np.random.default_rng(0)
     net, _ = init_weights(0)
     batch = random_batch(rng)
     grad, metrics = compute_gradients(net, batch)
     net.zero_grad()
-    reference_total_loss(net, batch).backward()  # independent conv implementation
+    reference_total_loss(net, batch).backward()
     expected = torch.cat([p.grad.reshape(-1) for p in net.parameters()]).numpy()
-    # float32, different summation orders (GEMM vs conv): equal to float tolerance
+    # float32 with other summation orders (GEMM vs conv): equal to float tolerance,
+    # measured max |difference| / max |gradient| ~ 1e-6
+    assert np.abs(grad - expected).max() <= 1e-4 * np.abs(expected).max()
     np.testing.assert_allclose(grad, expected, rtol=2e-3, atol=2e-6)
     assert metrics["losses/ae_magno"] == pytest.approx(
         (metrics["losses/ae_magno_fine"] + metrics["losses/ae_magno_coarse"]) / 2)
 
 
+def test_bf16_gradients_are_close_to_fp32():
+    rng = np.random.default_rng(3)
+    net, _ = init_weights(3)
+    batch = random_batch(rng, n=64)
+    g32, m32 = compute_gradients(net, batch, "fp32")
+    g16, m16 = compute_gradients(net, batch, "bf16")
+    n_ae = net.n_ae_params
+    relative = np.linalg.norm(g16[:n_ae] - g32[:n_ae]) / np.linalg.norm(g32[:n_ae])
+    cosine = g16[:n_ae] @ g32[:n_ae] / np.linalg.norm(g16[:n_ae]) / np.linalg.norm(g32[:n_ae])
+    assert relative < 0.05 and cosine > 0.999, (relative, cosine)
+    assert m16["losses/ae_magno"] == pytest.approx(m32["losses/ae_magno"], rel=0.01)
+
+
 def test_critics_do_not_train_the_encoders():
+    """Codes reach the critics with the gradient stopped: other rewards, same AE gradients."""
     rng = np.random.default_rng(1)
     net, _ = init_weights(1)
-    parts = losses(net, random_batch(rng))
-    critic_only = sum(v for k, v in parts.items() if k.startswith("critic_"))
-    grads = torch.autograd.grad(critic_only, list(net.ae.parameters()), allow_unused=True)
-    assert all(g is None or torch.count_nonzero(g) == 0 for g in grads)
-    assert torch.isclose(total_loss(parts), parts["ae_parvo"] + parts["ae_magno"] + critic_only)
+    batch = random_batch(rng)
+    g1, _ = compute_gradients(net, batch)
+    g2, _ = compute_gradients(net, {**batch, "rewards": batch["rewards"] * 10 + 3})
+    n_ae = net.n_ae_params
+    np.testing.assert_array_equal(g1[:n_ae], g2[:n_ae])
+    assert not np.array_equal(g1[n_ae:], g2[n_ae:])
 
 
 def test_adam_is_torch_adam_bit_for_bit():
