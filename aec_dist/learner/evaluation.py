@@ -55,11 +55,12 @@ def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, dist
     per joint (px for vergence, px/iteration for pan and tilt). Sub-pixel: all < 1."""
     runs = _runs(env, agent, TEST_STARTS, n_stimuli, distance, iterations, progress)
     result: dict = {"starts": list(TEST_STARTS), "n_stimuli": n_stimuli, "distance": distance,
-                    "iterations": iterations, "by_start": {}}
+                    "iterations": iterations, "by_start": {}, "by_stimulus": {}}
     for joint in JOINTS:
-        final = np.abs(np.array([[traj[-1] for traj in per_start] for per_start in runs[joint]]))
+        final = np.abs(np.array([[traj[-1] for traj in per_start] for per_start in runs[joint]]))  # (starts, stimuli)
         result[joint] = float(final.mean())
         result["by_start"][joint] = {str(s): float(v) for s, v in zip(TEST_STARTS, final.mean(axis=1))}
+        result["by_stimulus"][joint] = final.mean(axis=0).tolist()
     return result
 
 

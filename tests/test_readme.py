@@ -1,0 +1,23 @@
+"""The README's Quickstart: exactly two commands, the ones CI and users run."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def block_after(text: str, marker: str) -> list[str]:
+    match = re.search(rf"<!-- {marker} -->\s*```\n(.*?)```", text, re.S)
+    assert match, f"no code block under <!-- {marker} -->"
+    return [line for line in match.group(1).splitlines() if line.strip()]
+
+
+def test_quickstart_has_the_two_commands():
+    text = (ROOT / "README.md").read_text()
+    quickstart = text.split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    assert quickstart.count("```") == 4  # two code blocks, nothing else to run
+    run, test = block_after(text, "run-command"), block_after(text, "test-command")
+    assert len(run) == 1 and len(test) == 1
+    assert run[0].endswith("-m aec_dist.launch") and "pip install -e ." in run[0]
+    assert test[0].endswith("-m pytest") and 'pip install -e ".[test]"' in test[0]
+    assert "<!-- test-command -->" in (ROOT / ".ci" / "run").read_text()  # CI runs exactly this block
