@@ -12,10 +12,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-BUILTIN_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "ihc.png", "motorcycle_left.png", "rocket.jpg")
+BUILTIN_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "ihc.png", "motorcycle_left.png")
 """scikit-image's colour photos with texture everywhere. Left out: hubble_deep_field and
-retina (mostly black: a crop there carries no disparity or motion), motorcycle_right
-(the same scene as motorcycle_left)."""
+retina (mostly black), rocket (mostly sky: 97 % of its crops fail MIN_TEXTURE), where a
+crop carries no disparity or motion; motorcycle_right (the scene of motorcycle_left)."""
+MIN_TEXTURE = 5.0
+"""A crop is used only if the middle of the screen, where the eyes look, is textured
+along both axes: the median over 16x16-px blocks of the central half (at the 192 px the
+screen spans) of min(mean squared grey-level gradient along x, along y) must reach
+this. A patch of uniform sky carries no disparity or motion, and edges of a single
+orientation hide the motion along them (the aperture problem). Measured on 300 random
+crops each: rejects 97 % of the rocket photo's, 7 % of the coffee's, 2 % of the cat's."""
+TEXTURE_TRIES = 30
 TEST_SEED = 20_21
 """Seed of the fixed test crops: independent of the run seed, so every run is tested alike."""
 MIN_SIDE = 64
@@ -84,19 +92,42 @@ class StimulusSet:
         return _cached_read(self._paths[index])
 
     def random_crop(self, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-        """A square crop of a random image, 50-100 % of its short side, randomly flipped."""
+        """A textured square crop of a random image, 50-100 % of its short side, randomly flipped."""
         index = int(rng.integers(len(self)))
-        return _crop(self.image(index), rng), self.names[index]
+        return _textured_crop(self.image(index), rng), self.names[index]
 
     def test_crop(self, k: int) -> tuple[np.ndarray, str]:
         """Test stimulus k: the same crop for every run (images taken in turn)."""
         index = k % len(self)
-        return _crop(self.image(index), np.random.default_rng([TEST_SEED, k])), self.names[index]
+        return _textured_crop(self.image(index), np.random.default_rng([TEST_SEED, k])), self.names[index]
 
 
 @functools.lru_cache(maxsize=64)
 def _cached_read(path: Path) -> np.ndarray:
     return _read_image(path)
+
+
+def texture_energy(crop: np.ndarray) -> float:
+    """The MIN_TEXTURE measure of a crop (grey levels^2 per px^2)."""
+    grey = cv2.resize(crop, (192, 192), interpolation=cv2.INTER_AREA).astype(np.float32).mean(axis=2)
+    centre = cv2.GaussianBlur(grey, (0, 0), 0.5)[48:144, 48:144]  # the prefilter's band limit
+    ex = np.square(np.diff(centre, axis=1))[:80, :80].reshape(5, 16, 5, 16).mean(axis=(1, 3))
+    ey = np.square(np.diff(centre, axis=0))[:80, :80].reshape(5, 16, 5, 16).mean(axis=(1, 3))
+    return float(np.median(np.minimum(ex, ey)))
+
+
+def _textured_crop(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The first of up to TEXTURE_TRIES random crops textured along both axes (or the
+    most textured one, for an image that has none)."""
+    best, best_energy = None, -1.0
+    for _ in range(TEXTURE_TRIES):
+        crop = _crop(image, rng)
+        energy = texture_energy(crop)
+        if energy >= MIN_TEXTURE:
+            return crop
+        if energy > best_energy:
+            best, best_energy = crop, energy
+    return best
 
 
 def _crop(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -10,7 +10,7 @@ from aec_dist.sim.stimuli import StimulusError, StimulusSet, make_texture
 
 
 def test_builtin_photos_are_colour_and_local(stimuli):
-    assert len(stimuli) >= 6
+    assert len(stimuli) >= 5
     for i in range(len(stimuli)):
         image = stimuli.image(i)
         assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
@@ -84,3 +84,18 @@ def test_bad_stimulus_folder_fails_at_start(tmp_path, case):
 def test_out_of_range_configuration(field, value, message):
     with pytest.raises(ConfigError, match=message):
         Config(**{field: value})
+
+
+def test_crops_are_textured_along_both_axes(stimuli):
+    from aec_dist.sim.stimuli import MIN_TEXTURE, texture_energy
+
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        assert texture_energy(stimuli.random_crop(rng)[0]) >= MIN_TEXTURE
+    for k in range(20):
+        assert texture_energy(stimuli.test_crop(k)[0]) >= MIN_TEXTURE
+    # a uniform image has no textured crop: the most textured one is used, not a hang
+    flat = np.full((200, 200, 3), 90, np.uint8)
+    from aec_dist.sim.stimuli import _textured_crop
+
+    assert _textured_crop(flat, rng).shape[2] == 3
