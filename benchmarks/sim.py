@@ -38,13 +38,14 @@ def run(steps: int = 2000, seed: int = 0) -> dict:
     for i in range(steps):
         if i % env.config.episode_length == 0:
             t = time.perf_counter()
-            env.reset(seed=int(rng.integers(1 << 30)))
+            env.reset()  # seeded once above: the sequence goes on (a texture per 4 episodes)
             reset_time += time.perf_counter() - t
         env.step(rng.integers(0, 9, size=3))
     total = time.perf_counter() - start
     env.close()
     per_step = total / steps
-    # A reset renders two frames (the episode's first magno input) and loads a new texture.
+    # A reset renders two frames (the episode's first magno input) and, every fourth
+    # episode, loads a new texture.
     result = {
         "bare_two_eye_render_ms": bare * 1e3,
         "step_ms_incl_reset": per_step * 1e3,

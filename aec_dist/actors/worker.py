@@ -75,8 +75,9 @@ class SimulatorWorker:
                 self._adopt(*ray.get(self.server.latest.remote()))
             base = self.tag
             t0 = time.perf_counter()
+            seed = int(self.rng.integers(2**31)) if played == 0 else None  # then the env's own stream
             episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
-                                   reward_scale=cfg.reward_scale, seed=int(self.rng.integers(2**31)))
+                                   reward_scale=cfg.reward_scale, seed=seed)
             self.buffer.add(episode.magno, episode.actions, episode.rewards)
             t1 = time.perf_counter()
             grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size), cfg.precision)

@@ -41,13 +41,16 @@ class Trainer:
         self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli)
         self.agent = Agent(self.net)
         self.last_test: dict | None = None
+        self._seeded = False
 
     def train_episode(self) -> dict[str, float]:
         """One episode, its transitions into the buffer, one update on one batch."""
         cfg = self.config
         t0 = time.perf_counter()
+        # The first episode seeds the environment; later ones continue its own stream.
+        seed, self._seeded = (None if self._seeded else int(self.rng.integers(2**31))), True
         episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
-                               reward_scale=cfg.reward_scale, seed=int(self.rng.integers(2**31)))
+                               reward_scale=cfg.reward_scale, seed=seed)
         self.buffer.add(episode.magno, episode.actions, episode.rewards)
         t1 = time.perf_counter()
         batch = self.buffer.sample(self.rng, cfg.batch_size)

@@ -21,6 +21,8 @@ from aec_dist.sim.retina import SIDE, magno_stack, parvo_of_magno, retina_frame
 from aec_dist.sim.scene import Scene
 from aec_dist.sim.stimuli import StimulusSet, make_texture
 
+VIEWS_PER_TEXTURE = 4
+"""Training episodes per loaded texture, each with the screen turned differently."""
 CONTROLLED_OPTIONS = {"stimulus", "distance", "pan_error", "tilt_error", "vergence_error"}
 
 
@@ -52,6 +54,9 @@ class BinocularHeadEnv(gym.Env):
         self.action_space = gym.spaces.MultiDiscrete([len(ACTIONS)] * len(JOINTS))
         self.render_mode = "rgb_array"
         self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
+        self._turns_left: list[int] = []
+        self._crop_name = ""
+        self.quarter_turns = 0
         self.iteration = 0
         self.distance = self.config.eval_distance
         self.screen_speed = np.zeros(2)
@@ -60,7 +65,11 @@ class BinocularHeadEnv(gym.Env):
 
     # --- episode ---
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """A seed starts a new reproducible sequence of episodes (and a new texture);
+        without one, the sequence goes on from the environment's own random state."""
         super().reset(seed=seed)
+        if seed is not None:
+            self._turns_left = []
         rng, cfg = self.np_random, self.config
         options = dict(options or {})
         unknown = set(options) - CONTROLLED_OPTIONS
@@ -76,8 +85,7 @@ class BinocularHeadEnv(gym.Env):
                                            float(options.get("tilt_error", 0.0))])
             vergence = fixation_vergence_px(self.distance) + float(options.get("vergence_error", 0.0))
         else:
-            crop, self.stimulus_name = self.stimuli.random_crop(rng)
-            self.scene.set_texture(make_texture(crop, self.scene.footprint_px, cfg.texture_size))
+            self._next_view(rng)
             self.distance = float(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
             speed = rng.uniform(0.0, cfg.screen_speed_max)
             direction = rng.uniform(0.0, 2 * math.pi)
@@ -88,7 +96,7 @@ class BinocularHeadEnv(gym.Env):
         self.iteration = 0
         # Two frames before the first decision: the screen starts straight ahead and
         # makes one move while the eyes rest, so the first magno input shows motion.
-        self.scene.set_screen(0.0, 0.0)
+        self.scene.set_screen(0.0, 0.0, self.quarter_turns)
         previous = self._look()
         self._current = self._advance_screen_and_look()
         self._magno = magno_stack(previous, self._current)
@@ -129,7 +137,20 @@ class BinocularHeadEnv(gym.Env):
         return {"errors": self.errors(), "stimulus": self.stimulus_name, "distance": self.distance,
                 "screen_speed": self.screen_speed.tolist(), "iteration": self.iteration}
 
+    def _next_view(self, rng: np.random.Generator) -> None:
+        """Training episodes: a new textured crop every VIEWS_PER_TEXTURE episodes, shown
+        turned by a different multiple of 90 degrees each time (a texture load costs ~20 ms,
+        five iterations' rendering; the turns also balance horizontal and vertical structure)."""
+        if not self._turns_left:
+            crop, self._crop_name = self.stimuli.random_crop(rng)
+            self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
+            self._turns_left = list(rng.permutation(VIEWS_PER_TEXTURE))
+        self.quarter_turns = int(self._turns_left.pop())
+        self.stimulus_name = f"{self._crop_name}@{90 * self.quarter_turns}deg"
+
     def _set_stimulus(self, k: int) -> None:
+        self._turns_left = []  # the screen shows a test texture now: the next training episode loads anew
+        self.quarter_turns = 0
         k = int(k)
         if not 0 <= k < self.config.eval_stimuli:
             raise ValueError(f"stimulus must be in [0, {self.config.eval_stimuli}), got {k}")
@@ -143,7 +164,7 @@ class BinocularHeadEnv(gym.Env):
     def _advance_screen_and_look(self) -> np.ndarray:
         # Frame t shows the screen after t + 1 moves (frame -1 is the start, straight ahead).
         moves = self.iteration + 1
-        self.scene.set_screen(self.screen_speed[0] * moves, self.screen_speed[1] * moves)
+        self.scene.set_screen(self.screen_speed[0] * moves, self.screen_speed[1] * moves, self.quarter_turns)
         return self._look()
 
     def _look(self) -> np.ndarray:

@@ -54,6 +54,9 @@ RESET_EVERY_TEXTURES = 16
 """pybullet keeps every loaded texture (~9 MB each) until the world is reset."""
 
 
+_QUARTER_TURNS = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]  # (cos, sin) of k * 90 degrees
+
+
 def head_frame(pan_px: float, tilt_px: float) -> np.ndarray:
     """Rotation matrix whose columns are the head's right, forward and up axes."""
     p, t = px_to_rad(pan_px), px_to_rad(tilt_px)
@@ -134,11 +137,15 @@ class Scene:
                                    physicsClientId=self.client)
         self._texture_key = key
 
-    def set_screen(self, azimuth_px: float, elevation_px: float) -> None:
-        """Put the screen centre at this azimuth/elevation on the sphere, facing the head."""
+    def set_screen(self, azimuth_px: float, elevation_px: float, quarter_turns: int = 0) -> None:
+        """Put the screen centre at this azimuth/elevation on the sphere, facing the head,
+        turned by quarter_turns x 90 degrees about its normal (the square stays in place:
+        four views of one texture)."""
         frame = head_frame(azimuth_px, elevation_px)
+        c, s = _QUARTER_TURNS[quarter_turns % 4]
+        turned = frame @ np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
         pybullet.resetBasePositionAndOrientation(
-            self.screen, (frame @ np.array([0.0, RENDER_RADIUS_M, 0.0])).tolist(), _quaternion(frame),
+            self.screen, (frame @ np.array([0.0, RENDER_RADIUS_M, 0.0])).tolist(), _quaternion(turned),
             physicsClientId=self.client)
 
     def render(self, head: HeadState, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
