@@ -285,8 +285,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     import ray
 
+    grpc_address = f"{config.grpc_address.rpartition(':')[0]}:{grpc_server.port}"  # the bound port (if :0)
     print(f"aec_dist: {how}; {ray.cluster_resources().get('CPU', 0):g} CPUs; status on "
-          f"grpc://{config.grpc_address} (python -m aec_dist.status --address {config.grpc_address}), "
+          f"grpc://{grpc_address} (python -m aec_dist.status --address {grpc_address}), "
           f"control token in {Path(config.run_dir) / TOKEN_FILE}", flush=True)
     print(f"Ray dashboard: http://{dashboard} (token auth: log in with the token `ray get-auth-token` prints)"
           if dashboard else "Ray dashboard: not running", flush=True)

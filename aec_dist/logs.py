@@ -8,7 +8,6 @@ grouped by prefix (`losses/...`, `errors/...`, `perf/...`).
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any, Iterator, Protocol
@@ -81,6 +80,3 @@ def read_jsonl(path: str | Path) -> Iterator[dict[str, Any]]:
             if isinstance(record, dict):
                 yield record
 
-
-def finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)

@@ -12,7 +12,6 @@ runs (e.g. reward "new" against "old" on the same seeds) and draws their curves.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time

@@ -35,12 +35,15 @@ class SimulatorWorker:
         self.net = AECNet()
         self.agent = Agent(self.net)
         self.buffer = ReplayBuffer(config.buffer_size)
-        hello = ray.get(self.server.register.remote(index, ray.get_runtime_context().get_node_id(), os.getpid()))
+        hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker keeps its experience
             self.buffer.add(**hello["mirror"])
         self.rng = worker_rng(config.seed, index, hello["restarts"])
         self.tag: WeightsTag | None = None
         self._adopt(*ray.get(self.server.latest.remote()))
+
+    def _register(self):
+        return self.server.register.remote(self.index, ray.get_runtime_context().get_node_id(), os.getpid())
 
     def _adopt(self, tag: WeightsTag, ref: list) -> None:
         """Load `tag`'s weights if they are newer than those held (or from a restarted server)."""
@@ -48,7 +51,8 @@ class SimulatorWorker:
         if self.tag is None or restarted or tag.version > self.tag.version:
             self.net.set_flat(ray.get(ref[0]).flat)
             self.tag = tag
-        if restarted:  # the new server has no mirror of this buffer: send it
+        if restarted:  # the new server knows nothing of this worker: introduce it, send the buffer
+            self._register()
             self.server.restore_mirror.remote(self.index, **self.buffer.contents())
 
     def _settle(self, pending, wait: bool) -> bool:

@@ -30,18 +30,6 @@ CRITIC_FILTERS = {"pan": 64, "tilt": 64, "vergence": 32}
 N_ACTIONS = 9
 
 
-def to_unit_range(images: torch.Tensor) -> torch.Tensor:
-    """uint8 [0, 255] -> float32 [-1, 1]."""
-    return images.to(torch.float32).mul_(1 / 127.5).sub_(1.0)
-
-
-def patches(x: torch.Tensor) -> torch.Tensor:
-    """(B, C, 32, 32) -> (B, 49, C*64): the 8x8 stride-4 patches, flattened as (C, 8, 8)."""
-    b, c = x.shape[:2]
-    u = x.unfold(2, PATCH, STRIDE).unfold(3, PATCH, STRIDE)  # (B, C, 7, 7, 8, 8)
-    return u.permute(0, 2, 3, 1, 4, 5).reshape(b, GRID * GRID, c * PATCH * PATCH)
-
-
 class PatchAutoencoder(nn.Module):
     """Encoder: 8x8xC -> hidden -> code (LeakyReLU); decoder: code -> 8x8xC (linear)."""
 

@@ -7,8 +7,9 @@ the version it was computed on) is recorded; gradients staler than `max_stalenes
 non-finite ones, and ones from before a server restart are dropped and counted.
 
 Concurrency: pushes run one at a time in the "grad" group; status, weights and
-control calls run in the "control" group, so they never queue behind an update. One
-lock guards the weights while they are changed or copied.
+control calls run in the "control" group, so they never queue behind the pushes
+waiting. One lock guards the weights and counters while they change or are copied (a
+status or weights call waits at most for the one Adam step in progress, ~5 ms).
 
 Restart: Ray restarts the actor after a crash; it then reloads the run's latest
 checkpoint (its version never goes back past it) under a new incarnation.
@@ -55,7 +56,7 @@ class ParameterServer:
         self.ckpt_path = self.run_dir / checkpoint.FILE_NAME
         self.incarnation = uuid.uuid4().hex[:8]
         self.started = time.time()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         net = AECNet()
         self.layout = net.layout
         self.adam = Adam(net.n_params, net.n_ae_params, config.ae_lr, config.critic_lr)
@@ -119,41 +120,42 @@ class ParameterServer:
     @ray.method(concurrency_group="grad")
     def push(self, push: Push) -> PushReply:
         now = time.time()
-        worker = self.workers.setdefault(push.worker, {"episodes": 0, "restarts": 0, "node": "", "pid": 0})
-        worker["last_heartbeat"] = now
-        base = push.base
-        reason = "applied"
-        staleness = self.version - base.version
-        if self.stop_requested or (self.config.episodes and self.counters["episodes"] >= self.config.episodes):
-            reason = "budget"
-        elif base.incarnation != self.incarnation:
-            reason = "restart"
-        elif staleness > self.config.max_staleness:
-            reason = "stale"
-        elif not (isinstance(push.gradient, np.ndarray) and push.gradient.dtype == np.float32
-                  and push.gradient.shape == self.flat.shape):
-            reason = "malformed"
-        elif not np.isfinite(push.gradient).all():
-            reason = "nonfinite"
-        if reason == "applied":
-            with self._lock:
+        with self._lock:
+            worker = self.workers.setdefault(push.worker, {"episodes": 0, "restarts": 0, "node": "", "pid": 0})
+            worker["last_heartbeat"] = now
+            base = push.base
+            reason = "applied"
+            staleness = self.version - base.version
+            if self.stop_requested or (self.config.episodes and self.counters["episodes"] >= self.config.episodes):
+                reason = "budget"
+            elif base.incarnation != self.incarnation:
+                reason = "restart"
+            elif staleness > self.config.max_staleness:
+                reason = "stale"
+            elif not (isinstance(push.gradient, np.ndarray) and push.gradient.dtype == np.float32
+                      and push.gradient.shape == self.flat.shape):
+                reason = "malformed"
+            elif not np.isfinite(push.gradient).all():
+                reason = "nonfinite"
+            if reason == "applied":
                 self.adam.step(self.flat, push.gradient)
                 self.version += 1
-            self.counters["updates_applied"] += 1
-            self.counters["episodes"] += 1
-            self.staleness_hist[staleness] += 1
-            worker["episodes"] += 1
-            worker["last_staleness"] = staleness
-            self._mirror(push)
-            self.recent.append(push.summary)
-            self._block.append({"step": self.counters["episodes"], **push.summary})
-            if len(self._block) == LOSS_BLOCK:
-                self.history["losses"].append(_block_mean(self._block))
-                self._block = []
-            self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
-        else:
-            self.counters[f"dropped_{reason}"] += 1
-        rates = self._throughput(now)
+                self.counters["updates_applied"] += 1
+                self.counters["episodes"] += 1
+                self.staleness_hist[staleness] += 1
+                worker["episodes"] += 1
+                worker["last_staleness"] = staleness
+                self._mirror(push)
+                self.recent.append(push.summary)
+                self._block.append({"step": self.counters["episodes"], **push.summary})
+                if len(self._block) == LOSS_BLOCK:
+                    self.history["losses"].append(_block_mean(self._block))
+                    self._block = []
+                self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
+            else:
+                self.counters[f"dropped_{reason}"] += 1
+        with self._lock:
+            rates = self._throughput(now)
         record = {**push.summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
@@ -183,20 +185,22 @@ class ParameterServer:
     @ray.method(concurrency_group="control")
     def register(self, worker: int, node: str, pid: int) -> dict[str, Any]:
         """A worker (re)starting: how often it restarted, and its mirrored replay buffer."""
-        if worker in self.workers and self.workers[worker].get("pid") not in (None, pid):
-            self.workers[worker]["restarts"] += 1
-        w = self.workers.setdefault(worker, {"episodes": 0, "restarts": 0})
-        w.update(node=node, pid=pid, last_heartbeat=time.time(), state="running")
-        mirror = self.mirrors.get(worker)
-        w["restored_transitions"] = len(mirror) if mirror is not None else 0
-        return {"restarts": w["restarts"], "mirror": mirror.contents() if mirror is not None else None}
+        with self._lock:
+            if worker in self.workers and self.workers[worker].get("pid") not in (None, 0, pid):
+                self.workers[worker]["restarts"] += 1
+            w = self.workers.setdefault(worker, {"episodes": 0, "restarts": 0})
+            w.update(node=node, pid=pid, last_heartbeat=time.time(), state="running")
+            mirror = self.mirrors.get(worker)
+            w["restored_transitions"] = len(mirror) if mirror is not None else 0
+            return {"restarts": w["restarts"], "mirror": mirror.contents() if mirror is not None else None}
 
     @ray.method(concurrency_group="control")
     def restore_mirror(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """A worker re-uploading its buffer after this server restarted (mirrors are not checkpointed)."""
         buf = ReplayBuffer(self.config.buffer_size)
         buf.add(magno, actions, rewards)
-        self.mirrors[worker] = buf
+        with self._lock:
+            self.mirrors[worker] = buf
 
     @ray.method(concurrency_group="control")
     def report_test(self, result: dict) -> None:
@@ -204,7 +208,8 @@ class ParameterServer:
         values = {f"errors/test_{j}": result[j] for j in JOINTS}
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
                        "perf/eval_s": result.get("seconds", 0.0)})
-        self.history["tests"].append({"step": result["episode"], **values})
+        with self._lock:
+            self.history["tests"].append({"step": result["episode"], **values})
         self.metrics.on_test(result)
         self.logger.write(values, result["episode"])
 
@@ -228,25 +233,30 @@ class ParameterServer:
     @ray.method(concurrency_group="control")
     def status(self) -> Status:
         now = time.time()
-        hist = dict(sorted(self.staleness_hist.items()))
+        with self._lock:  # a consistent copy; the pushes change these dicts
+            hist = dict(sorted(self.staleness_hist.items()))
+            recent = list(self.recent)
+            counters, version = dict(self.counters), self.version
+            worker_copies = {i: dict(w) for i, w in self.workers.items()}
+            last_test = dict(self.history["tests"][-1]) if self.history["tests"] else None
+            throughput = self._throughput(now)
         total = sum(hist.values())
-        recent = list(self.recent)
         keys = {k for r in recent for k in r}
         latest = {k: float(np.mean([r[k] for r in recent if k in r])) for k in sorted(keys)}
         workers = {}
-        for i, w in sorted(self.workers.items()):
+        for i, w in sorted(worker_copies.items()):
             age = now - w.get("last_heartbeat", now)
             workers[i] = {**w, "state": "lost" if age > HEARTBEAT_LOST_S else w.get("state", "running"),
                           "heartbeat_age_s": age}
-        done = bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes)
+        done = bool(self.config.episodes and counters["episodes"] >= self.config.episodes)
         return {
             "run_id": self.run_id, "incarnation": self.incarnation, "pid": os.getpid(),
             "state": "done" if done else "stopping" if self.stop_requested else "running",
-            "version": self.version, "counters": dict(self.counters), "episodes_target": self.config.episodes,
+            "version": version, "counters": counters, "episodes_target": self.config.episodes,
             "staleness": {"histogram": hist, "mean": sum(k * v for k, v in hist.items()) / total if total else 0.0,
                           "max": max(hist) if hist else 0, "bound": self.config.max_staleness},
-            "throughput": self._throughput(now), "latest": latest, "workers": workers,
-            "tests": self.history["tests"][-1] if self.history["tests"] else None,
+            "throughput": throughput, "latest": latest, "workers": workers,
+            "tests": last_test,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
             "started": self.started,
         }
@@ -255,10 +265,11 @@ class ParameterServer:
     def curves(self, max_points: int = 500) -> dict[str, list]:
         """Test errors (every evaluation) and training numbers (means over blocks of
         episodes, merged further to at most max_points)."""
-        losses = self.history["losses"]
+        with self._lock:
+            losses, tests = list(self.history["losses"]), list(self.history["tests"])
         merge = max(1, -(-len(losses) // max(1, max_points)))
         merged = [_merge(losses[i:i + merge]) for i in range(0, len(losses), merge)]
-        return {"tests": list(self.history["tests"]), "losses": merged}
+        return {"tests": tests, "losses": merged}
 
     def _throughput(self, now: float, window_s: float = 30.0) -> dict[str, float]:
         points = [p for p in self.rate_window if now - p[0] <= window_s]

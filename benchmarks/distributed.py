@@ -1,0 +1,162 @@
+"""Training throughput and the parameter server's headroom.
+
+    python -m benchmarks.distributed [--seconds S]
+
+(c) episodes/s of `python -m aec_dist.launch` with 1 and 2 workers (embedded Ray, real
+    batches of 200, no evaluation) against the single-process trainer, each measured
+    over the same steady window after a warm-up;
+(d) parameter-server gradients applied/s and weight-publish latency, against the rate
+    the workers of (c) produce gradients;
+(e) bytes moved per update: gradient and transitions in, weights out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aec_dist.config import Config
+from benchmarks.common import write_result
+
+WARMUP_S = 25.0
+
+
+def single_process_rate(seconds: float, threads: int = 2) -> float:
+    from aec_dist.learner.trainer import Trainer
+
+    trainer = Trainer(Config(torch_threads=threads, eval_every=0))
+    try:
+        end_warmup = time.perf_counter() + WARMUP_S
+        while time.perf_counter() < end_warmup:
+            trainer.train_episode()
+        start, n = time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            trainer.train_episode()
+            n += 1
+        return n / (time.perf_counter() - start)
+    finally:
+        trainer.close()
+
+
+def launch_rate(workers: int, seconds: float) -> dict:
+    """Run a real launch, stop it with SIGINT, read the rate off its log's steady window."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Path(tmp) / "run"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "aec_dist.launch", "--workers", str(workers), "--episodes", "0",
+             "--eval-every", "0", "--no-tensorboard", "--log-every", "1000", "--run-dir", str(run),
+             "--grpc-address", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        log = run / "metrics.jsonl"
+        deadline = time.time() + 180
+        while not log.is_file() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+        time.sleep(WARMUP_S + seconds)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+        if proc.returncode != 0:
+            raise RuntimeError(f"launch failed:\n{out}")
+        records = [json.loads(line) for line in log.open() if '"applied": true' in line]
+    t0 = records[0]["time"] + WARMUP_S
+    window = [r for r in records if t0 <= r["time"] <= t0 + seconds]
+    span = window[-1]["time"] - window[0]["time"]
+    per_worker = {w: sum(1 for r in window if r["worker"] == w) / span for w in range(workers)}
+    staleness = [r["perf/staleness"] for r in window]
+    return {"episodes_per_s": (len(window) - 1) / span, "per_worker_pushes_per_s": per_worker,
+            "staleness_mean": float(np.mean(staleness)), "staleness_max": int(max(staleness)),
+            "gradient_s_mean": float(np.mean([r["perf/gradient_s"] for r in window])),
+            "episode_s_mean": float(np.mean([r["perf/episode_s"] for r in window]))}
+
+
+def server_capacity(pushes: int = 200) -> dict:
+    """(d) A parameter server alone: how many gradients it applies per second, and how
+    long publishing a new version takes (one ray.put of the weights)."""
+    import ray
+
+    from aec_dist.interfaces import Push
+    from aec_dist.learner.networks import AECNet
+    from aec_dist.param_server import server as ps
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            config = Config(run_dir=tmp, max_staleness=10**9, tensorboard=False, checkpoint_every=10**9)
+            actor = ps.create(config, "bench", "", ray.get_runtime_context().get_node_id())
+            tag, _ = ray.get(actor.latest.remote())
+            n = AECNet().n_params
+            push = Push(worker=0, base=tag, gradient=np.full(n, 1e-6, np.float32),
+                        magno=np.zeros((10, 2, 12, 32, 32), np.uint8), actions=np.zeros((10, 3), np.int64),
+                        rewards=np.zeros((10, 3), np.float32), summary={"losses/ae_magno": 0.1})
+            ref = ray.put(push)
+            ray.get([actor.push.remote(ref) for _ in range(10)])  # warm-up
+            start = time.perf_counter()
+            ray.get([actor.push.remote(ref) for _ in range(pushes)])
+            applied_per_s = pushes / (time.perf_counter() - start)
+            latencies = []
+            for _ in range(30):
+                ray.get(actor.push.remote(ref))
+                t = time.perf_counter()
+                _, wref = ray.get(actor.latest.remote())  # a new version: one ray.put
+                ray.get(wref[0])
+                latencies.append(time.perf_counter() - t)
+            ray.kill(actor)
+            push_bytes = len(pickle.dumps(push, protocol=5))
+            weights_bytes = n * 4
+    finally:
+        ray.shutdown()
+    return {"applied_per_s": applied_per_s, "publish_and_fetch_latency_ms_median": float(np.median(latencies) * 1e3),
+            "push_bytes": push_bytes, "gradient_bytes": n * 4, "weights_bytes": weights_bytes}
+
+
+def run(seconds: float = 60.0) -> dict:
+    single = single_process_rate(seconds)
+    launches = {w: launch_rate(w, seconds) for w in (1, 2)}
+    server = server_capacity()
+    produced = sum(launches[2]["per_worker_pushes_per_s"].values())
+    per_worker = produced / 2
+    return {
+        "seconds": seconds, "single_process_episodes_per_s": single,
+        "launch": {str(w): v for w, v in launches.items()},
+        "speedup_1_worker": launches[1]["episodes_per_s"] / single,
+        "speedup_2_workers": launches[2]["episodes_per_s"] / single,
+        "server": server, "workers_push_per_s": produced,
+        "server_headroom": server["applied_per_s"] / produced,
+        "workers_one_server_can_feed": server["applied_per_s"] / per_worker,
+        "bytes_per_update": {"in": server["push_bytes"], "out": server["weights_bytes"],
+                             "note": "in: one Push (gradient + the episode's transitions + summary); out: one "
+                                     "weights fetch (in steady state each update is fetched once, by the next "
+                                     "worker to start an episode)"},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0)
+    args = parser.parse_args()
+    r = run(args.seconds)
+    print(f"single-process trainer (2 threads): {r['single_process_episodes_per_s']:.2f} episodes/s (baseline)")
+    for w in ("1", "2"):
+        l = r["launch"][w]
+        print(f"launch, {w} worker(s): {l['episodes_per_s']:.2f} episodes/s = "
+              f"{r[f'speedup_{w}_worker' + ('s' if w == '2' else '')]:.2f}x; staleness mean {l['staleness_mean']:.2f} "
+              f"max {l['staleness_max']}")
+    s = r["server"]
+    print(f"parameter server: {s['applied_per_s']:.0f} gradients/s against {r['workers_push_per_s']:.2f}/s produced "
+          f"by 2 workers = {r['server_headroom']:.0f}x headroom (~{r['workers_one_server_can_feed']:.0f} workers); "
+          f"publish+fetch {s['publish_and_fetch_latency_ms_median']:.1f} ms")
+    print(f"bytes per update: in {s['push_bytes'] / 1e6:.2f} MB, out {s['weights_bytes'] / 1e6:.2f} MB")
+    print("wrote", write_result("distributed", r))
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    main()

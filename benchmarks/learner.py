@@ -1,0 +1,124 @@
+"""One update (gradients of a batch of 200) against the GEMM peak measured in the same run.
+
+    python -m benchmarks.learner
+
+The update's GEMM work is counted exactly from the layer sizes (SPEC §6: ~21 GFLOP,
+forward and backward of the four patch autoencoders; the critics add ~1 %, not
+counted). Peak: the best of large square and update-shaped GEMMs, at the same thread
+count and precision.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
+from aec_dist.learner.update import compute_gradients
+from benchmarks.common import write_result
+
+BATCH = 200
+
+
+def update_gflop(batch: int = BATCH) -> float:
+    """Forward (3 GEMMs), weight gradients (3) and input gradients of layers 2 and 3, per
+    autoencoder, both scales: 2 * N * (2 K H + 3 H C + 3 C K) FLOP with N = batch * 49."""
+    n = batch * GRID * GRID
+    total = 0
+    for p in PATHWAYS:
+        k, h, c = CHANNELS[p] * PATCH * PATCH, HIDDEN[p], CODE[p]
+        total += 2 * 2 * n * (2 * k * h + 3 * h * c + 3 * c * k)
+    return total / 1e9
+
+
+def _time(fn, repeat: int) -> list[float]:
+    fn()
+    out = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def gemm_peak(dtype: torch.dtype) -> float:
+    """GFLOP/s: the best of a 2048^3 product and the update's largest GEMM shape."""
+    best = 0.0
+    for m, k, n in ((2048, 2048, 2048), (BATCH * 49, 768, 192), (192, BATCH * 49, 768)):
+        a, b = torch.randn(m, k).to(dtype), torch.randn(k, n).to(dtype)
+        t = min(_time(lambda: torch.mm(a, b), 5))
+        best = max(best, 2 * m * k * n / t / 1e9)
+    return best
+
+
+def batch_of(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {"magno": rng.integers(0, 256, (BATCH, 2, 12, 32, 32), dtype=np.uint8),
+            "actions": rng.integers(0, 9, (BATCH, 3)).astype(np.int64),
+            "rewards": rng.normal(size=(BATCH, 3)).astype(np.float32)}
+
+
+def run(threads: tuple[int, ...] = (1, 2), repeat: int = 8) -> dict:
+    net, _ = init_weights(0)
+    rng = np.random.default_rng(0)
+    batch = batch_of(rng)
+    gflop = update_gflop()
+    result: dict = {"update_gflop": gflop, "batch": BATCH, "by_threads": {}}
+    before = torch.get_num_threads()
+    try:
+        for t in threads:
+            torch.set_num_threads(t)
+            row = {}
+            for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+                peak = gemm_peak(dtype)
+                times = _time(lambda: compute_gradients(net, batch, precision), repeat)
+                median = statistics.median(times)
+                row[precision] = {"update_s_median": median, "update_s_min": min(times),
+                                  "achieved_gflop_s": gflop / median, "gemm_peak_gflop_s": peak,
+                                  "fraction_of_own_peak": gflop / median / peak}
+            row["bf16_speedup_over_fp32"] = row["fp32"]["update_s_median"] / row["bf16"]["update_s_median"]
+            row["fp32_fraction_of_fp32_peak"] = row["fp32"]["fraction_of_own_peak"]
+            row["bf16_vs_fp32_peak"] = gflop / row["bf16"]["update_s_median"] / row["fp32"]["gemm_peak_gflop_s"]
+            result["by_threads"][str(t)] = row
+    finally:
+        torch.set_num_threads(before)
+    result["bf16_numerics"] = bf16_difference(net, rng)
+    return result
+
+
+def bf16_difference(net, rng: np.random.Generator) -> dict:
+    """bf16 against fp32 on the same batches: relative L2 difference of the autoencoder
+    gradient, its cosine, and the reported loss's relative difference."""
+    rel, cos, loss = [], [], []
+    n_ae = net.n_ae_params
+    for _ in range(3):
+        batch = batch_of(rng)
+        g32, m32 = compute_gradients(net, batch, "fp32")
+        g16, m16 = compute_gradients(net, batch, "bf16")
+        a, b = g32[:n_ae], g16[:n_ae]
+        rel.append(float(np.linalg.norm(b - a) / np.linalg.norm(a)))
+        cos.append(float(a @ b / np.linalg.norm(a) / np.linalg.norm(b)))
+        loss.append(abs(m16["losses/ae_magno"] - m32["losses/ae_magno"]) / m32["losses/ae_magno"])
+    return {"ae_gradient_relative_l2": float(np.mean(rel)), "ae_gradient_cosine": float(np.mean(cos)),
+            "magno_loss_relative": float(np.mean(loss))}
+
+
+def main() -> None:
+    result = run()
+    print(f"update on a batch of {BATCH}: {result['update_gflop']:.1f} GFLOP of autoencoder GEMMs")
+    for t, row in result["by_threads"].items():
+        for p in ("fp32", "bf16"):
+            r = row[p]
+            print(f"  {t} thread(s) {p}: {r['update_s_median'] * 1e3:6.1f} ms, {r['achieved_gflop_s']:6.1f} GFLOP/s "
+                  f"= {r['fraction_of_own_peak']:.0%} of the {p} GEMM peak ({r['gemm_peak_gflop_s']:.0f} GFLOP/s)")
+        print(f"  {t} thread(s): bf16 {row['bf16_speedup_over_fp32']:.2f}x faster than fp32")
+    n = result["bf16_numerics"]
+    print(f"bf16 vs fp32: gradient relative L2 {n['ae_gradient_relative_l2']:.4f}, cosine {n['ae_gradient_cosine']:.5f}, "
+          f"loss {n['magno_loss_relative']:.2%}")
+    print("wrote", write_result("learner", result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""Summarise a distributed run (a launch's run directory) like benchmarks.learning does a
+single-process one, and compare the two.
+
+    python -m benchmarks.run_summary RUN_DIR [--baseline benchmarks/results/learning/single-new-s1.json]
+
+Writes benchmarks/results/learning/dist-<name>.json: the test-error curve, when each
+joint first gets and stays below 1 (episodes and wall time), updates/s, staleness mean
+and max, and the speed-up over the single-process trainer for the same episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from aec_dist.logs import read_jsonl
+from aec_dist.sim.head import JOINTS
+from benchmarks.common import machine
+from benchmarks.learning import OUT, first_staying_below, summarise
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--baseline", type=Path, default=OUT / "single-new-s1.json")
+    args = parser.parse_args()
+    log = args.run_dir / "metrics.jsonl"
+    records = list(read_jsonl(log))
+    applied = [r for r in records if r.get("applied")]
+    tests = [r for r in records if "errors/test_pan" in r]
+    run = json.loads((args.run_dir / "run.json").read_text())
+    start = run["started"]
+    summary = summarise(log)
+    # wall time at which each test's weights existed: the time of the episode they were labelled with
+    time_of_episode = {r["step"]: r["time"] for r in applied}
+    wall = {t["step"]: time_of_episode.get(t["step"], t["time"]) - start for t in tests}
+    below = summary["all_joints_first_staying_below_1"]
+    staleness = np.array([r["perf/staleness"] for r in applied])
+    end = applied[-1]["time"]
+    result = {
+        "machine": machine(), "config": run["config"], "run_dir": str(args.run_dir),
+        "episodes": len(applied), "wall_s": end - start, "episodes_per_s": len(applied) / (end - start),
+        "updates_per_s": len(applied) / (end - start),
+        "staleness": {"mean": float(staleness.mean()), "max": int(staleness.max()),
+                      "histogram": {int(k): int(v) for k, v in zip(*np.unique(staleness, return_counts=True))}},
+        "dropped": {r: sum(1 for x in records if x.get("reason") == r) for r in
+                    ("stale", "nonfinite", "restart", "budget", "malformed")},
+        "all_joints_below_1_at_wall_s": wall.get(below) if below is not None else None,
+        "first_staying_below_1_wall_s": {j: (wall.get(e) if e is not None else None)
+                                         for j, e in summary["first_staying_below_1"].items()},
+        **summary,
+    }
+    if args.baseline.is_file():
+        base = json.loads(args.baseline.read_text())
+        base_log = Path("runs") / f"bench-{args.baseline.stem}" / "metrics.jsonl"
+        n = min(result["episodes"], base["episodes"])
+        result["baseline"] = {"file": str(args.baseline), "episodes": base["episodes"], "wall_s": base["wall_s"]}
+        result["speedup_same_episodes"] = (base["wall_s"] * n / base["episodes"]) / (result["wall_s"] * n / result["episodes"])
+        base_below = base["all_joints_first_staying_below_1"]
+        result["baseline"]["all_joints_first_staying_below_1"] = base_below
+        if base_log.is_file() and base_below is not None:
+            base_records = list(read_jsonl(base_log))
+            t0 = base_records[0]["time"]
+            result["baseline"]["all_joints_below_1_at_wall_s"] = next(
+                r["time"] - t0 for r in base_records if r.get("step") == base_below and "errors/test_pan" in r)
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"dist-{args.run_dir.name}.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    c, b = result["test_curve"], result["first_staying_below_1"]
+    print(f"{result['episodes']} episodes in {result['wall_s'] / 60:.1f} min = {result['episodes_per_s']:.2f} episodes/s "
+          f"(= updates/s); staleness mean {result['staleness']['mean']:.2f} max {result['staleness']['max']}")
+    print("final test error: " + "  ".join(f"{j} {c[j][-1]:.2f}" for j in JOINTS))
+    print("first staying below 1 (episode): " + "  ".join(f"{j} {b[j]}" for j in JOINTS) + f"  all {below}"
+          + (f" at {result['all_joints_below_1_at_wall_s'] / 60:.1f} min" if below is not None else ""))
+    if "speedup_same_episodes" in result:
+        print(f"speed-up over the single-process trainer for the same episodes: {result['speedup_same_episodes']:.2f}x")
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
