@@ -150,33 +150,37 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
     controlled, random = results["controlled"], results["random_controlled"]
     errors = np.array(controlled["errors"])
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
-    for ax, j in zip(axes, JOINTS):
-        recon = np.array(controlled[j]["recon"])
-        for row in recon:
-            ax.plot(errors, row, color="tab:blue", lw=0.6, alpha=0.6)
-        ax.plot(errors, recon.mean(axis=0), color="tab:red", lw=2, label="mean over stimuli")
-        ax.plot(errors, np.array(random[j]["recon"]).mean(axis=0), color="k", ls="--", label="random weights")
-        ax.set_xlabel(f"{j} error ({UNITS[j]})")
-        ax.set_ylabel(f"{controlled[j]['pathway']} reconstruction error (MSE)")
-        ax.set_title(j)
-    axes[0].legend()
+    # Trained weights on top, random weights below, each on its own scale: the random
+    # level (~0.35) would flatten the trained V-shapes (~0.01) on a shared axis.
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7), layout="constrained")
+    for col, j in enumerate(JOINTS):
+        for row, (data, label) in enumerate(((controlled, "trained"), (random, "random weights"))):
+            ax = axes[row, col]
+            recon = np.array(data[j]["recon"])
+            for curve in recon:
+                ax.plot(errors, curve, color="tab:blue", lw=0.6, alpha=0.6)
+            ax.plot(errors, recon.mean(axis=0), color="tab:red", lw=2, label="mean over stimuli")
+            ax.set_xlabel(f"{j} error ({UNITS[j]})")
+            ax.set_ylabel(f"{data[j]['pathway']} reconstruction error (MSE)")
+            ax.set_title(f"{j}, {label}")
+    axes[0, 0].legend()
     _save(fig, out / "reconstruction_vs_error.png", figures,
           "Reconstruction error (mean of both scales) against each joint's error, one blue curve per test "
-          "stimulus, their mean in red, random weights dashed: V-shaped after training, flat before.")
+          "stimulus, their mean in red; top: the trained autoencoders (V-shaped), bottom: random weights (flat).")
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
-    for ax, j in zip(axes, JOINTS):
-        for scale, style in (("fine", "-"), ("coarse", "--")):
-            ax.plot(errors, np.array(controlled[j][f"recon_{scale}"]).mean(axis=0), style, label=f"{scale} scale")
-            ax.plot(errors, np.array(random[j][f"recon_{scale}"]).mean(axis=0), style, color="gray",
-                    label=f"{scale}, random weights")
-        ax.set_xlabel(f"{j} error ({UNITS[j]})")
-        ax.set_ylabel("reconstruction error (MSE)")
-        ax.set_title(j)
-    axes[0].legend(fontsize=8)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7), layout="constrained")
+    for col, j in enumerate(JOINTS):
+        for row, (data, label) in enumerate(((controlled, "trained"), (random, "random weights"))):
+            ax = axes[row, col]
+            for scale, style in (("fine", "-"), ("coarse", "--")):
+                ax.plot(errors, np.array(data[j][f"recon_{scale}"]).mean(axis=0), style, label=f"{scale} scale")
+            ax.set_xlabel(f"{j} error ({UNITS[j]})")
+            ax.set_ylabel("reconstruction error (MSE)")
+            ax.set_title(f"{j}, {label}")
+    axes[0, 0].legend(fontsize=8)
     _save(fig, out / "reconstruction_by_scale.png", figures,
-          "Mean reconstruction error of each scale (fine: 9 deg, coarse: 27 deg) against each joint's error.")
+          "Mean reconstruction error of each scale (fine: 9 deg, coarse: 27 deg) against each joint's error; "
+          "top: trained, bottom: random weights.")
 
     policy = policy_probabilities(controlled)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
