@@ -103,6 +103,9 @@ class Launcher:
         self.runs: list = []
         self.losses: dict[int, str] = {}
         """Why each worker was last lost (kept after Ray reschedules it)."""
+        self.worker_nodes: dict[int, set[str]] = {}
+        """Every node each worker has run on, and those of them seen dead."""
+        self.dead_nodes: dict[int, set[str]] = {}
 
     # --- start ---
     def start(self) -> None:
@@ -150,12 +153,18 @@ class Launcher:
         status = ray.get(self.server.status.remote(), timeout=60)
         alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
         for i, w in status["workers"].items():
+            # Every node a worker ran on is remembered, so a node death is reported even when
+            # Ray has already restarted the worker elsewhere before this poll saw it.
+            seen = self.worker_nodes.setdefault(i, set())
+            if w.get("node"):
+                seen.add(w["node"])
             if w.get("node") and w["node"] not in alive:  # reported at once, not after the heartbeat timeout
                 w["state"] = "lost"
-                if self.losses.get(i, "").split(" at ")[0] != f"its node {w['node'][:12]} died":
-                    self.losses[i] = f"its node {w['node'][:12]} died at {time.strftime('%H:%M:%S')}"
-                    print(f"worker {i} lost: {self.losses[i]}", flush=True)
-            elif w["state"] == "lost" and not self.losses.get(i, "").startswith("no heartbeat"):
+            for node in sorted(seen - alive - self.dead_nodes.get(i, set())):
+                self.dead_nodes.setdefault(i, set()).add(node)  # reported once
+                self.losses[i] = f"its node {node[:12]} died at {time.strftime('%H:%M:%S')}"
+                print(f"worker {i} lost: {self.losses[i]}", flush=True)
+            if w["state"] == "lost" and w.get("node") in alive and not self.losses.get(i, "").startswith("no heartbeat"):
                 self.losses[i] = f"no heartbeat for {w['heartbeat_age_s']:.0f} s at {time.strftime('%H:%M:%S')}"
                 print(f"worker {i} lost: {self.losses[i]}", flush=True)
             if i in self.losses:
@@ -262,12 +271,13 @@ def progress_line(status: dict, elapsed: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser("python -m aec_dist.launch", __doc__.strip().splitlines()[0])
-    config = absolute_paths(config_from_args(parser.parse_args(argv), parser))
+    config = config_from_args(parser.parse_args(argv), parser)
     try:
-        check_inputs(config)
+        check_inputs(config)  # before absolute_paths, so errors name the paths as the user typed them
     except (StimulusError, checkpoint.CheckpointError, LaunchError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    config = absolute_paths(config)
     launcher = Launcher(config)
     # The status service comes first: a taken port fails the launch before anything starts.
     token = resolve_token(config.run_dir, config.grpc_token)

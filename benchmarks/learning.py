@@ -3,6 +3,7 @@ SPEC §9 test error over episodes, and when each joint gets (and stays) below 1.
 
     python -m benchmarks.learning --reward new --seed 1 --episodes 10000 --torch-threads 2
     python -m benchmarks.learning --compare benchmarks/results/learning/*.json
+    python -m benchmarks.learning --from-log runs/bench-single-old-s1   # a run stopped early
 
 Writes benchmarks/results/learning/<tag>-<reward>-s<seed>.json (the curves, downsampled
 training numbers, wall time, updates/s); the full per-episode log goes to
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aec_dist.config import build_parser, config_from_args
+from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import JsonlLogger, read_jsonl
 from aec_dist.sim.head import JOINTS
@@ -134,10 +135,35 @@ def compare(paths: list[str]) -> None:
     print("wrote", out)
 
 
+def from_log(run_dir: Path, tag: str) -> None:
+    """The result file of a run stopped before its budget, from its log (wall time and
+    rates from the log's own timestamps; the run's config from its command line)."""
+    log = run_dir / "metrics.jsonl"
+    records = list(read_jsonl(log))
+    train_records = [r for r in records if "perf/update_s" in r]
+    name = run_dir.name[len("bench-"):] if run_dir.name.startswith("bench-") else run_dir.name
+    _, reward, seed = name.rsplit("-", 2)
+    config = Config(reward=reward, seed=int(seed[1:]), torch_threads=2)
+    wall = records[-1]["time"] - records[0]["time"]
+    result = {"machine": machine(), "config": config.to_dict(), "episodes": len(train_records), "wall_s": wall,
+              "episodes_per_s": len(train_records) / wall, "stopped_early": True,
+              "update_s_mean": float(np.mean([r["perf/update_s"] for r in train_records])),
+              "play_s_mean": float(np.mean([r["perf/episode_s"] for r in train_records])),
+              "eval_s_total": float(sum(r.get("perf/eval_s", 0.0) for r in records)),
+              "updates_per_s": len(train_records) / wall, **summarise(log)}
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{tag}-{reward}-{seed}.json"
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    print_table([result])
+    print("wrote", path)
+
+
 def main() -> None:
     argv = sys.argv[1:]
     if argv and argv[0] == "--compare":
         compare(argv[1:])
+    elif argv and argv[0] == "--from-log":
+        from_log(Path(argv[1]), argv[2] if len(argv) > 2 else "single")
     else:
         train(argv)
 

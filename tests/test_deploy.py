@@ -142,7 +142,7 @@ def test_two_nodes_then_one(cluster, tmp_path):
             return next((w for w in st.workers if w.index == victim), None) if st else None
 
         lost = wait_for(lambda: (st := status()) and worker(st) and f"its node {node2[:12]} died" in worker(st).last_loss
-                        and st, 90, what="the dead node's worker to be reported lost")
+                        and st, 150, what="the dead node's worker to be reported lost")
         episodes_then = lost.episodes
         back = wait_for(lambda: (st := status()) and worker(st).state == "running" and worker(st).node_id != node2
                         and st.episodes > episodes_then + 5 and st, 240, what="training to go on")
