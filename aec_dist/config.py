@@ -138,14 +138,14 @@ class Config:
         if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
             raise ConfigError(f"grpc_address must be host:port, got {self.grpc_address!r}")
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> "Config":
+    def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> Config:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -153,7 +153,7 @@ class Config:
         return cls(**values)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Config":
+    def from_file(cls, path: str | Path) -> Config:
         """Read a .json or .toml file of field values (unnamed fields keep defaults)."""
         path = Path(path)
         try:

@@ -49,18 +49,19 @@ def main() -> None:
     write_result("distributed", c)
     base = c["single_process_episodes_per_s"]
     for w, key in (("1", "speedup_1_worker"), ("2", "speedup_2_workers")):
-        l = c["launch"][w]
-        rows.append((f"(c) launch, {w} worker(s)", f"{l['episodes_per_s']:.2f} episodes/s, staleness "
-                     f"{l['staleness_mean']:.1f}/{l['staleness_max']}", f"single process {base:.2f} episodes/s",
+        run = c["launch"][w]
+        rows.append((f"(c) launch, {w} worker(s)", f"{run['episodes_per_s']:.2f} episodes/s, staleness "
+                     f"{run['staleness_mean']:.1f}/{run['staleness_max']}", f"single process {base:.2f} episodes/s",
                      f"{c[key]:.2f}"))
     s = c["server"]
-    rows.append(("(d) parameter server", f"{s['applied_per_s']:.0f} gradients/s, publish {s['publish_and_fetch_latency_ms_median']:.1f} ms",
+    rows.append(("(d) parameter server",
+                 f"{s['applied_per_s']:.0f} gradients/s, publish {s['publish_and_fetch_latency_ms_median']:.1f} ms",
                  f"2 workers produce {c['workers_push_per_s']:.2f}/s", f"{c['server_headroom']:.0f}"))
     rows.append(("(e) bytes per update", f"in {s['push_bytes'] / 1e6:.2f} MB, out {s['weights_bytes'] / 1e6:.2f} MB",
                  "gradient alone", f"{s['push_bytes'] / s['gradient_bytes']:.2f}"))
 
     widths = [max(len(r[i]) for r in rows + [("figure", "value", "baseline", "ratio")]) for i in range(4)]
-    line = "  ".join("{:<%d}" % w for w in widths)
+    line = "  ".join(f"{{:<{w}}}" for w in widths)
     print()
     print(line.format("figure", "value", "baseline (same run)", "ratio"))
     for r in rows:

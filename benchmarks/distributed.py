@@ -145,10 +145,10 @@ def main() -> None:
     r = run(args.seconds)
     print(f"single-process trainer (2 threads): {r['single_process_episodes_per_s']:.2f} episodes/s (baseline)")
     for w in ("1", "2"):
-        l = r["launch"][w]
-        print(f"launch, {w} worker(s): {l['episodes_per_s']:.2f} episodes/s = "
-              f"{r[f'speedup_{w}_worker' + ('s' if w == '2' else '')]:.2f}x; staleness mean {l['staleness_mean']:.2f} "
-              f"max {l['staleness_max']}")
+        one = r["launch"][w]
+        print(f"launch, {w} worker(s): {one['episodes_per_s']:.2f} episodes/s = "
+              f"{r[f'speedup_{w}_worker' + ('s' if w == '2' else '')]:.2f}x; staleness mean {one['staleness_mean']:.2f} "
+              f"max {one['staleness_max']}")
     s = r["server"]
     print(f"parameter server: {s['applied_per_s']:.0f} gradients/s against {r['workers_push_per_s']:.2f}/s produced "
           f"by 2 workers = {r['server_headroom']:.0f}x headroom (~{r['workers_one_server_can_feed']:.0f} workers); "

@@ -19,7 +19,7 @@ import numpy as np
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import machine
-from benchmarks.learning import OUT, first_staying_below, summarise
+from benchmarks.learning import OUT, summarise
 
 
 def main() -> None:

@@ -12,6 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
+
 def tiny() -> list[str]:
     """Flags that make a run cheap (small batches, one test stimulus) and give it a free
     gRPC port."""

@@ -8,7 +8,7 @@ eyes start at rest and the screen moves at -error. During a run all three joints
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -8,8 +8,8 @@ deterministic torch CPU kernels at a fixed thread count).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 

@@ -13,10 +13,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from aec_dist.learner.networks import (CRITIC_PATHWAY, GRID, PATCH, PATHWAYS, SCALES, SLOPE, STRIDE, AECNet,
-                                       PatchAutoencoder)
+from aec_dist.learner.networks import (
+    CRITIC_PATHWAY,
+    GRID,
+    PATCH,
+    PATHWAYS,
+    SCALES,
+    SLOPE,
+    STRIDE,
+    AECNet,
+    PatchAutoencoder,
+)
 from aec_dist.sim.head import JOINTS
-
 
 COMPUTE_DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16}
 

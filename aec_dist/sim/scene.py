@@ -41,7 +41,7 @@ def _quiet():
 with _quiet():
     import pybullet
 
-from aec_dist.sim.head import INTEROCULAR_M, PX_DEG, HeadState, px_to_rad
+from aec_dist.sim.head import INTEROCULAR_M, PX_DEG, HeadState, px_to_rad  # noqa: E402 - after the quiet pybullet import above
 
 RENDER_PX = 96
 """Rendered side of each eye's image: the central 96x96 px of the 320x240 eye camera."""

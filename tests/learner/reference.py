@@ -3,7 +3,7 @@
 import torch
 import torch.nn.functional as F
 
-from aec_dist.learner.networks import AECNet, SLOPE
+from aec_dist.learner.networks import SLOPE, AECNet
 
 
 def conv_autoencoder_loss(ae, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

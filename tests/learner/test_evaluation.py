@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from aec_dist.learner.agent import Agent, Look
 from aec_dist.learner import evaluation
+from aec_dist.learner.agent import Agent, Look
 from aec_dist.learner.evaluation import behaviour_set, controlled_error_set
 from aec_dist.learner.networks import init_weights
 from aec_dist.sim.head import ACTIONS

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from aec_dist.sim.scene import Scene
 from aec_dist.sim.head import HeadState
+from aec_dist.sim.scene import Scene
 from tests.helpers import gray, measure_shift
 
 FINE_L, FINE_R = slice(6, 9), slice(9, 12)  # parvo channels of the magno stack
