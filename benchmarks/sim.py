@@ -22,39 +22,38 @@ def run(steps: int = 2000, seed: int = 0) -> dict:
     env.reset(seed=seed)
     bare = timed(lambda: env.scene.render(env.head.state, env.distance), repeat=300)
 
-    render_time = 0.0
-    real_render = env.scene.render
+    spent = {"render": 0.0, "texture": 0.0}
 
-    def counted_render(*args):
-        nonlocal render_time
-        t = time.perf_counter()
-        out = real_render(*args)
-        render_time += time.perf_counter() - t
-        return out
+    def counted(what, fn):
+        def wrapper(*args):
+            t = time.perf_counter()
+            out = fn(*args)
+            spent[what] += time.perf_counter() - t
+            return out
+        return wrapper
 
-    env.scene.render = counted_render
+    env.scene.render = counted("render", env.scene.render)
+    env._next_view = counted("texture", env._next_view)  # crop choice, prefilter, texture load (every 4th episode)
     rng = np.random.default_rng(seed)
-    reset_time, start = 0.0, time.perf_counter()
+    start = time.perf_counter()
     for i in range(steps):
         if i % env.config.episode_length == 0:
-            t = time.perf_counter()
-            env.reset()  # seeded once above: the sequence goes on (a texture per 4 episodes)
-            reset_time += time.perf_counter() - t
+            env.reset()  # seeded once above: the sequence goes on
         env.step(rng.integers(0, 9, size=3))
     total = time.perf_counter() - start
     env.close()
     per_step = total / steps
-    # A reset renders two frames (the episode's first magno input) and, every fourth
-    # episode, loads a new texture.
+    # An episode of 10 steps renders 11 frames: a reset renders the frame before the
+    # first move, so the episode's first magno input shows motion.
     result = {
         "bare_two_eye_render_ms": bare * 1e3,
         "step_ms_incl_reset": per_step * 1e3,
         "steps_per_s": steps / total,
         "ratio_step_vs_bare_render": per_step / bare,
         "split_ms_per_step": {
-            "render": render_time / steps * 1e3,
-            "reset_excl_render (texture, stimulus)": (reset_time - bare * steps / env.config.episode_length) / steps * 1e3,
-            "rest": (total - render_time - reset_time + bare * steps / env.config.episode_length) / steps * 1e3,
+            "render (11 frames per 10 steps)": spent["render"] / steps * 1e3,
+            "texture (crop, prefilter, load)": spent["texture"] / steps * 1e3,
+            "rest (joints, retina, stacks)": (total - spent["render"] - spent["texture"]) / steps * 1e3,
         },
     }
     return result

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -67,6 +68,20 @@ class Cluster:
     def stop(self) -> None:
         ray_cli("stop", "--force")
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def attached_cluster(**kwargs):
+    """A Cluster with this test process attached to it as a Ray driver (namespace aec_dist)."""
+    import ray
+
+    c = Cluster(**kwargs)
+    ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
+    try:
+        yield c
+    finally:
+        ray.shutdown()
+        c.stop()
 
 
 def launch(args: list[str], cwd: Path, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:

@@ -10,16 +10,13 @@ import pytest
 import ray
 
 from aec_dist.learner import checkpoint
-from tests.ray_helpers import Cluster, start_launch, tiny, wait_for
+from tests.ray_helpers import attached_cluster, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    c = Cluster()
-    ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
-    yield c
-    ray.shutdown()
-    c.stop()
+    with attached_cluster() as c:
+        yield c
 
 
 @pytest.fixture(scope="module")

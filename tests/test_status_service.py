@@ -20,16 +20,13 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from aec_dist.learner import checkpoint
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import Cluster, free_port, launch, start_launch, tiny, wait_for
+from tests.ray_helpers import attached_cluster, free_port, launch, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    c = Cluster(dashboard=True)
-    ray.init(address=c.address, namespace="aec_dist", logging_level="ERROR")
-    yield c
-    ray.shutdown()
-    c.stop()
+    with attached_cluster(dashboard=True) as c:
+        yield c
 
 
 @pytest.fixture(scope="module")

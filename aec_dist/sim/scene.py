@@ -50,8 +50,9 @@ RENDER_RADIUS_M = 1.0
 RENDER_FOV_DEG = math.degrees(2 * math.atan(RENDER_PX / 2 * math.tan(math.radians(PX_DEG))))
 """26.52 degrees: chosen so one image pixel at the centre is exactly one px of angle
 (the linear 96 * 0.28125 = 27 degrees would make a 1 px movement 0.981 image px)."""
-RESET_EVERY_TEXTURES = 16
-"""pybullet keeps every loaded texture (~9 MB each) until the world is reset."""
+RECONNECT_EVERY_TEXTURES = 16
+"""pybullet keeps every loaded texture (~5 MB each) until the client disconnects
+(resetSimulation does not free them): the scene reconnects every so many loads."""
 
 
 _QUARTER_TURNS = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]  # (cos, sin) of k * 90 degrees
@@ -94,22 +95,25 @@ class Scene:
     """One pybullet DIRECT client with the screen; renders both eyes."""
 
     def __init__(self, screen_width_deg: float):
-        with _quiet():
-            self.client = pybullet.connect(pybullet.DIRECT)
-        if self.client < 0:
-            raise RuntimeError("pybullet could not start a DIRECT client")
+        self.client = -1
         self.half_width = RENDER_RADIUS_M * math.tan(math.radians(screen_width_deg) / 2)
         self.footprint_px = 2 * self.half_width / (RENDER_RADIUS_M * math.tan(math.radians(PX_DEG)))
         self._dir = tempfile.mkdtemp(prefix="aec_textures_")
         self._loads = 0
         self._texture_key: object = None
-        self._projection = pybullet.computeProjectionMatrixFOV(
-            RENDER_FOV_DEG, 1.0, 0.01, 4 * RENDER_RADIUS_M, physicsClientId=self.client)
         self._build()
 
     def _build(self) -> None:
-        c = self.client
-        pybullet.resetSimulation(physicsClientId=c)  # frees every texture loaded so far
+        """A fresh pybullet client holding only the screen (the previous one, and every
+        texture it loaded, is freed)."""
+        if self.client >= 0:
+            pybullet.disconnect(physicsClientId=self.client)
+        with _quiet():
+            self.client = c = pybullet.connect(pybullet.DIRECT)
+        if c < 0:
+            raise RuntimeError("pybullet could not start a DIRECT client")
+        self._projection = pybullet.computeProjectionMatrixFOV(
+            RENDER_FOV_DEG, 1.0, 0.01, 4 * RENDER_RADIUS_M, physicsClientId=c)
         h = self.half_width
         # A mesh quad with explicit UVs shows the whole texture (a GEOM_BOX shows part);
         # winding [0, 1, 2] faces the head (the reverse winding is invisible).
@@ -124,7 +128,7 @@ class Scene:
         """Show an RGB uint8 texture; a repeated key reuses the texture already shown."""
         if key is not None and key == self._texture_key:
             return
-        if self._loads and self._loads % RESET_EVERY_TEXTURES == 0:
+        if self._loads and self._loads % RECONNECT_EVERY_TEXTURES == 0:
             self._build()
         # loadTexture caches by file name, so every texture gets a new one. BMP loads ~3x
         # faster than PNG.
