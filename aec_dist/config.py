@@ -71,8 +71,8 @@ class Config:
     """Replay buffer capacity in transitions (per simulator worker)."""
     batch_size: int = 200
     """Transitions per update, sampled uniformly from the buffer."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """Arithmetic of the autoencoder products in gradient computations (acting is always fp32)."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Autoencoder gradient arithmetic: auto = bf16 where the CPU has native bf16 (AMX, AVX512-BF16), else fp32."""
     torch_threads: int = 1
     """Torch intra-op threads per process (each Ray worker asks for one CPU)."""
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.learner import checkpoint
+from aec_dist.learner.update import resolve_precision
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, resolve_token
@@ -316,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         launcher.start()
         launcher.run_state = "running"
-        print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}"
+        print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}, gradients in "
+              f"{resolve_precision(config.precision)} (--precision {config.precision}, as resolved on this CPU)"
               + (f", resumed from {launcher.status['restored_from']} at version {launcher.status['version']}"
                  if launcher.status.get("restored_from") else ""), flush=True)
         last_print = 0.0

@@ -8,6 +8,8 @@ import platform
 import time
 from pathlib import Path
 
+from aec_dist.learner.update import resolve_precision
+
 RESULTS = Path(__file__).parent / "results"
 
 
@@ -23,7 +25,8 @@ def machine() -> dict:
     except OSError:
         pass
     info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M")}
+            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M"),
+            "native_bf16": resolve_precision("auto") == "bf16"}
     try:
         import ray
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.learner.trainer import Trainer
+from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import JsonlLogger, read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS, machine
@@ -70,7 +71,7 @@ def train(argv: list[str]) -> None:
     run_dir = Path("runs") / f"bench-{name}"
     log_path = run_dir / "metrics.jsonl"
     log_path.unlink(missing_ok=True)
-    config = config.replace(run_dir=str(run_dir))
+    config = config.replace(run_dir=str(run_dir), precision=resolve_precision(config.precision))  # "auto" recorded as what ran
     logger = JsonlLogger(log_path)
     trainer = Trainer(config, logger)
     start = time.perf_counter()

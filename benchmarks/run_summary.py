@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +58,7 @@ def main() -> None:
         base = json.loads(args.baseline.read_text())
         base_log = Path("runs") / f"bench-{args.baseline.stem}" / "metrics.jsonl"
         n = min(result["episodes"], base["episodes"])
-        result["baseline"] = {"file": str(args.baseline), "episodes": base["episodes"], "wall_s": base["wall_s"]}
+        result["baseline"] = {"file": os.path.relpath(args.baseline), "episodes": base["episodes"], "wall_s": base["wall_s"]}
         result["speedup_same_episodes"] = (base["wall_s"] * n / base["episodes"]) / (result["wall_s"] * n / result["episodes"])
         base_below = base["all_joints_first_staying_below_1"]
         result["baseline"]["all_joints_first_staying_below_1"] = base_below

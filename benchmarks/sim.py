@@ -43,15 +43,15 @@ def run(steps: int = 2000, seed: int = 0) -> dict:
     total = time.perf_counter() - start
     env.close()
     per_step = total / steps
-    # An episode of 10 steps renders 11 frames: a reset renders the frame before the
-    # first move, so the episode's first magno input shows motion.
+    # An episode of 10 steps renders 12 frames: a reset renders the two frames of the
+    # first magno input (before and after one screen move), so it shows motion.
     result = {
         "bare_two_eye_render_ms": bare * 1e3,
         "step_ms_incl_reset": per_step * 1e3,
         "steps_per_s": steps / total,
         "ratio_step_vs_bare_render": per_step / bare,
         "split_ms_per_step": {
-            "render (11 frames per 10 steps)": spent["render"] / steps * 1e3,
+            "render (12 frames per 10 steps)": spent["render"] / steps * 1e3,
             "texture (crop, prefilter, load)": spent["texture"] / steps * 1e3,
             "rest (joints, retina, stacks)": (total - spent["render"] - spent["texture"]) / steps * 1e3,
         },

@@ -7,6 +7,7 @@ single-process trainer (both) or a test.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -27,6 +28,20 @@ from aec_dist.learner.networks import (
 from aec_dist.sim.head import JOINTS
 
 COMPUTE_DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+@functools.cache
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bf16" on a CPU with native bf16 products (AMX or AVX512-BF16: there the
+    update is ~2x faster and learns the same, benchmarks/results/learning), else "fp32"
+    (emulated bf16 is slower than fp32)."""
+    if precision != "auto":
+        return precision
+    try:
+        native = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
+    except AttributeError:  # a torch without these probes: stay safe
+        native = False
+    return "bf16" if native else "fp32"
 
 
 def pixel_patches(magno: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -141,7 +156,7 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
 
     batch: magno (B, 2, 12, 32, 32) uint8, actions (B, 3) int64, rewards (B, 3) float32."""
     b = batch["magno"].shape[0]
-    rows = pixel_patches(torch.from_numpy(batch["magno"]), COMPUTE_DTYPE[precision])
+    rows = pixel_patches(torch.from_numpy(batch["magno"]), COMPUTE_DTYPE[resolve_precision(precision)])
     grads: dict[str, list[torch.Tensor]] = {}
     codes: dict[str, list[torch.Tensor]] = {p: [] for p in PATHWAYS}
     metrics: dict[str, float] = {}

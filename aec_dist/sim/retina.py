@@ -7,6 +7,7 @@ average); eye 0 = left.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 SCALES = ("fine", "coarse")
@@ -16,10 +17,10 @@ SIDE = 32
 def retina_frame(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     frame = np.empty((2, 2, 3, SIDE, SIDE), dtype=np.uint8)
     for eye, image in enumerate((left, right)):
-        chw = image.transpose(2, 0, 1)
-        frame[0, eye] = chw[:, SIDE:2 * SIDE, SIDE:2 * SIDE]
-        coarse = chw.reshape(3, SIDE, 3, SIDE, 3).astype(np.uint16).sum(axis=(2, 4))
-        frame[1, eye] = (coarse + 4) // 9  # rounded mean of each 3x3 block
+        frame[0, eye] = image[SIDE:2 * SIDE, SIDE:2 * SIDE].transpose(2, 0, 1)
+        # INTER_AREA at an integer factor: the rounded mean of each 3x3 block, ~10x faster
+        # than the numpy reduction (tests/sim/test_retina.py checks it against one).
+        frame[1, eye] = cv2.resize(image, (SIDE, SIDE), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
     return frame
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import Adam, compute_gradients
+from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
 from tests.learner.reference import reference_total_loss
 
 
@@ -43,6 +43,17 @@ def test_bf16_gradients_are_close_to_fp32():
     cosine = g16[:n_ae] @ g32[:n_ae] / np.linalg.norm(g16[:n_ae]) / np.linalg.norm(g32[:n_ae])
     assert relative < 0.05 and cosine > 0.999, (relative, cosine)
     assert m16["losses/ae_magno"] == pytest.approx(m32["losses/ae_magno"], rel=0.01)
+
+
+def test_auto_precision_is_bf16_exactly_where_the_cpu_has_native_bf16():
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    flags = set()
+    for line in open("/proc/cpuinfo"):
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            break
+    native = bool(flags & {"amx_bf16", "avx512_bf16"})
+    assert resolve_precision("auto") == ("bf16" if native else "fp32")
 
 
 def test_critics_do_not_train_the_encoders():
