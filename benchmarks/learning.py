@@ -72,6 +72,8 @@ def train(argv: list[str]) -> None:
     log_path = run_dir / "metrics.jsonl"
     log_path.unlink(missing_ok=True)
     config = config.replace(run_dir=str(run_dir), precision=resolve_precision(config.precision))  # "auto" recorded as what ran
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "run.json").write_text(json.dumps({"config": config.to_dict()}, indent=1) + "\n")  # for --from-log
     logger = JsonlLogger(log_path)
     trainer = Trainer(config, logger)
     start = time.perf_counter()
@@ -138,15 +140,19 @@ def compare(paths: list[str]) -> None:
 
 def from_log(run_dir: Path, tag: str) -> None:
     """The result file of a run stopped before its budget, from its log (wall time and
-    rates from the log's own timestamps; the run's config from its command line)."""
+    rates from the log's own timestamps; the config from the run's run.json, or for a run
+    made before run.json was written, from its directory name, precision unknown)."""
     log = run_dir / "metrics.jsonl"
     records = list(read_jsonl(log))
     train_records = [r for r in records if "perf/update_s" in r]
     name = run_dir.name[len("bench-"):] if run_dir.name.startswith("bench-") else run_dir.name
     _, reward, seed = name.rsplit("-", 2)
-    config = Config(reward=reward, seed=int(seed[1:]), torch_threads=2)
+    if (run_dir / "run.json").is_file():
+        config = json.loads((run_dir / "run.json").read_text())["config"]
+    else:
+        config = {**Config(reward=reward, seed=int(seed[1:]), torch_threads=2).to_dict(), "precision": "unknown"}
     wall = records[-1]["time"] - records[0]["time"]
-    result = {"machine": machine(), "config": config.to_dict(), "episodes": len(train_records), "wall_s": wall,
+    result = {"machine": machine(), "config": config, "episodes": len(train_records), "wall_s": wall,
               "episodes_per_s": len(train_records) / wall, "stopped_early": True,
               "update_s_mean": float(np.mean([r["perf/update_s"] for r in train_records])),
               "play_s_mean": float(np.mean([r["perf/episode_s"] for r in train_records])),

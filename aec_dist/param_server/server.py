@@ -154,7 +154,6 @@ class ParameterServer:
                 self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
             else:
                 self.counters[f"dropped_{reason}"] += 1
-        with self._lock:
             rates = self._throughput(now)
         record = {**push.summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
