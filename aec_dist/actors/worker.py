@@ -49,7 +49,10 @@ class SimulatorWorker:
         """Load `tag`'s weights if they are newer than those held (or from a restarted server)."""
         restarted = self.tag is not None and tag.incarnation != self.tag.incarnation
         if self.tag is None or restarted or tag.version > self.tag.version:
-            self.net.set_flat(ray.get(ref[0]).flat)
+            try:
+                self.net.set_flat(ray.get(ref[0]).flat)
+            except ray.exceptions.ObjectLostError:  # its owner, the server, died (e.g. with its node):
+                return  # keep these weights; the restarted server's come with the next reply
             self.tag = tag
         if restarted:  # the new server knows nothing of this worker: introduce it, send the buffer
             self._register()
