@@ -31,7 +31,7 @@ def table(s: pb.Status) -> str:
         f"{s.updates_applied}, dropped: {dropped}",
         f"throughput {s.throughput.episodes_per_s:.2f} episodes/s, {s.throughput.updates_per_s:.2f} updates/s   "
         f"staleness mean {s.staleness.mean:.2f}, max {s.staleness.max} (bound {s.staleness.bound})   "
-        f"server restarts {s.server_restarts}",
+        f"server restarts {s.server_restarts} (node {s.server_node_id[:12] or '-'})",
     ]
     t = s.latest_test
     lines.append("test error (px, px/iteration): " + ("  ".join(f"{j} {getattr(t, j):.3f}" for j in JOINTS)

@@ -76,6 +76,7 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.updates_dropped.update({k[len("dropped_"):]: v for k, v in c.items() if k.startswith("dropped_")})
     msg.episodes, msg.episodes_target = c["episodes"], snap["episodes_target"]
     msg.server_incarnation, msg.server_restarts = snap["incarnation"], c.get("restarts", 0)
+    msg.server_node_id = snap.get("node", "")
     for index, w in sorted(snap["workers"].items()):
         msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
                         episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),

@@ -134,10 +134,13 @@ def test_two_nodes_then_one(cluster, tmp_path):
                                     "--format", "json", "--filter", "state=ALIVE").stdout)
         workers = [a for a in listed if a["class_name"] == "SimulatorWorker" and s.run_id in a["name"]]
         assert {a["node_id"] for a in workers} == nodes
+        server = next(a for a in listed if a["name"] == f"aec-param-server-{s.run_id}")
+        assert server["node_id"] == s.server_node_id
         listed_nodes = json.loads(ray_cli("list", "nodes", "--address", f"http://127.0.0.1:{cluster.dashboard_port}",
                                           "--format", "json").stdout)
         node2 = next(n["node_id"] for n in listed_nodes if n["node_ip"] == "127.0.0.2")  # by its address
         victim = next(w.index for w in s.workers if w.node_id == node2)
+        assert s.server_node_id != node2  # the server stays with the launcher, on the head
         subprocess.run(["pkill", "-9", "-f", str(node2_dir)], check=False)  # the second node dies
         def worker(st):
             return next((w for w in st.workers if w.index == victim), None) if st else None
@@ -147,9 +150,8 @@ def test_two_nodes_then_one(cluster, tmp_path):
         episodes_then = lost.episodes
         back = wait_for(lambda: (st := status()) and worker(st).state == "running" and worker(st).node_id != node2
                         and st.episodes > episodes_then + 5 and st, 240, what="training to go on")
-        # The worker process was restarted elsewhere (if the parameter server ran on the dead
-        # node too, it restarted from its checkpoint, which does not carry restart counts).
-        assert (worker(back).restarts >= 1 or back.server_restarts >= 1) and proc.poll() is None
+        # The worker process was restarted elsewhere; the parameter server never went away.
+        assert worker(back).restarts >= 1 and back.server_restarts == 0 and proc.poll() is None
         assert worker(back).last_loss == worker(lost).last_loss  # what happened stays visible
     except TimeoutError as e:
         proc.send_signal(signal.SIGINT)

@@ -76,6 +76,9 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
                           and st, 120, what="the workers to carry on")
     assert carried_on["counters"]["dropped_restart"] >= 0 and run["proc"].poll() is None
     assert set(carried_on["workers"]) == {0, 1}  # both workers pushed to the new incarnation
+    # Ray's restart record counts the server's restart; the workers told it theirs.
+    assert carried_on["workers"][0]["restarts"] == 1 and carried_on["workers"][1]["restarts"] == 0
+    assert carried_on["node"] == before["node"]  # pinned to the launcher's node
 
 
 def test_sigint_checkpoints_and_exits_cleanly(run):

@@ -42,9 +42,10 @@ class Evaluator:
 
 
 def create(config: Config, server_name: str, run_id: str, node_id: str):
+    """On the launcher's node, hard-pinned for the parameter server's reason (see there)."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     actor_class = ray.remote(Evaluator)
     return actor_class.options(
         name=f"aec-evaluator-{run_id}", num_cpus=0, max_restarts=-1, max_task_retries=-1,
-        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=True)).remote(config, server_name)
+        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=False)).remote(config, server_name)

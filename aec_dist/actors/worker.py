@@ -35,15 +35,18 @@ class SimulatorWorker:
         self.net = AECNet()
         self.agent = Agent(self.net)
         self.buffer = ReplayBuffer(config.buffer_size)
+        self.restarts = 0  # as the server counts them: a new process cannot know
         hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker keeps its experience
             self.buffer.add(**hello["mirror"])
-        self.rng = worker_rng(config.seed, index, hello["restarts"])
+        self.restarts = hello["restarts"]
+        self.rng = worker_rng(config.seed, index, self.restarts)
         self.tag: WeightsTag | None = None
         self._adopt(*ray.get(self.server.latest.remote()))
 
     def _register(self):
-        return self.server.register.remote(self.index, ray.get_runtime_context().get_node_id(), os.getpid())
+        return self.server.register.remote(self.index, ray.get_runtime_context().get_node_id(), os.getpid(),
+                                           self.restarts)
 
     def _adopt(self, tag: WeightsTag, ref: list) -> None:
         """Load `tag`'s weights if they are newer than those held (or from a restarted server)."""
@@ -54,7 +57,8 @@ class SimulatorWorker:
             except ray.exceptions.ObjectLostError:  # its owner, the server, died (e.g. with its node):
                 return  # keep these weights; the restarted server's come with the next reply
             self.tag = tag
-        if restarted:  # the new server knows nothing of this worker: introduce it, send the buffer
+        if restarted:  # the new server knows nothing of this worker: introduce it (and its restart
+            # count), send the buffer
             self._register()
             self.server.restore_mirror.remote(self.index, **self.buffer.contents())
 

@@ -70,11 +70,12 @@ class ParameterServer:
             self.adam.load_state_dict(ckpt.adam)
             self.counters.update(ckpt.counters)
             self.restored_from = str(source)
-            if source == self.ckpt_path:
-                self.counters["restarts"] += 1
         else:
             _, weights = init_weights(config.seed)
             self.flat, self.version = weights.flat, 0
+        if _restarted_by_ray():  # counted with or without a checkpoint to restart from
+            self.counters["restarts"] += 1
+        self.node = ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
         self.stop_requested = False
         self.staleness_hist: collections.Counter[int] = collections.Counter()
         self.workers: dict[int, dict[str, Any]] = {}
@@ -182,12 +183,14 @@ class ParameterServer:
             return WeightsTag(self.incarnation, version), self._published[1]
 
     @ray.method(concurrency_group="control")
-    def register(self, worker: int, node: str, pid: int) -> dict[str, Any]:
-        """A worker (re)starting: how often it restarted, and its mirrored replay buffer."""
+    def register(self, worker: int, node: str, pid: int, restarts: int = 0) -> dict[str, Any]:
+        """A worker (re)starting: how often it restarted, and its mirrored replay buffer.
+        `restarts` is the count the worker knew, for a server that restarted since."""
         with self._lock:
-            if worker in self.workers and self.workers[worker].get("pid") not in (None, 0, pid):
-                self.workers[worker]["restarts"] += 1
             w = self.workers.setdefault(worker, {"episodes": 0, "restarts": 0})
+            if w.get("pid") not in (None, 0, pid):
+                w["restarts"] += 1
+            w["restarts"] = max(w["restarts"], restarts)  # a push may have made the entry first
             w.update(node=node, pid=pid, last_heartbeat=time.time(), state="running")
             mirror = self.mirrors.get(worker)
             w["restored_transitions"] = len(mirror) if mirror is not None else 0
@@ -249,7 +252,7 @@ class ParameterServer:
                           "heartbeat_age_s": age}
         done = bool(self.config.episodes and counters["episodes"] >= self.config.episodes)
         return {
-            "run_id": self.run_id, "incarnation": self.incarnation, "pid": os.getpid(),
+            "run_id": self.run_id, "incarnation": self.incarnation, "pid": os.getpid(), "node": self.node,
             "state": "done" if done else "stopping" if self.stop_requested else "running",
             "version": version, "counters": counters, "episodes_target": self.config.episodes,
             "staleness": {"histogram": hist, "mean": sum(k * v for k, v in hist.items()) / total if total else 0.0,
@@ -287,15 +290,24 @@ def actor_name(run_id: str) -> str:
     return f"aec-param-server-{run_id}"
 
 
+def _restarted_by_ray() -> bool:
+    """Whether Ray restarted this actor (False outside an actor, as in unit tests)."""
+    context = ray.get_runtime_context() if ray.is_initialized() else None
+    return bool(context and context.get_actor_id() and context.was_current_actor_reconstructed)
+
+
 def create(config: Config, run_id: str, resume: str, node_id: str):
     """The named, restartable actor, pinned to the launcher's node (where the run
-    directory is), with no CPU reserved: applying Adam is a few ms per update."""
+    directory is), with no CPU reserved: applying Adam is a few ms per update.
+    The pin is hard: Ray ignores a soft affinity for an actor that asks for no resources
+    and picks a random node (ray-project/ray#25360); if the launcher's node dies, the
+    launcher dies with it anyway."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     actor_class = ray.remote(concurrency_groups={"grad": 1, "control": 4})(ParameterServer)
     return actor_class.options(
         name=actor_name(run_id), num_cpus=0, max_restarts=-1, max_task_retries=-1,
-        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=True),
+        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=False),
     ).remote(config, run_id, resume)
 
 
