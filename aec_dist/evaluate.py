@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import html
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ from aec_dist.learner.agent import Agent
 from aec_dist.learner.networks import AECNet, init_weights
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.env import BinocularHeadEnv
-from aec_dist.sim.head import ACTIONS, JOINTS
+from aec_dist.sim.head import ACTIONS, JOINTS, deg_to_px
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 
 UNITS = {"pan": "px/iteration", "tilt": "px/iteration", "vergence": "px"}
@@ -61,6 +62,7 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int) -> dict:
         print("behaviour set", flush=True)
         behaviour = evaluation.behaviour_set(env, agent, n_stimuli=n_stimuli, distance=d,
                                              progress=Progress("behaviour"))
+        behaviour["pan_tilt_range_deg"] = config.pan_tilt_range_deg  # for the figure's caption
         print("random-weight baseline", flush=True)
         random_net, _ = init_weights(config.seed + 1_000)
         random = evaluation.controlled_error_set(env, Agent(random_net), n_stimuli=n_stimuli, distance=d,
@@ -115,6 +117,18 @@ def training_curves(run_dirs: list[Path]) -> dict:
         summary["episodes_to_subpixel"] = _episodes_to_subpixel(summary)
         out[reward] = summary
     return out
+
+
+def _joint_limit_note(behaviour: dict) -> str:
+    """Pursuing the fastest start, the eyes reach the pan/tilt range within the 20
+    iterations: say so, or the late rise of those lines reads as a failure of the policy."""
+    if "pan_tilt_range_deg" not in behaviour:
+        return ""
+    limit = deg_to_px(behaviour["pan_tilt_range_deg"])
+    speed = max(abs(s) for s in behaviour["starts"])
+    return (f" Pursuing {speed:g} px/iteration, the eyes reach the +-{behaviour['pan_tilt_range_deg']:g} deg "
+            f"pan/tilt range ({limit:.0f} px) after about {math.ceil(limit / speed)} iterations: the late rise "
+            "of the fastest starts' pan and tilt errors is that joint limit (SPEC 3), not the policy.")
 
 
 def _run_config(run_dir: Path) -> dict:
@@ -214,7 +228,8 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
     axes[0].legend(fontsize=8)
     _save(fig, out / "behaviour.png", figures,
           "Behaviour: each joint's error over 20 greedy iterations from every start in [-4, 4] (step 0.5; thin "
-          "lines: mean per start, blue negative to red positive), mean absolute error +- std in black.")
+          "lines: mean per start, blue negative to red positive), mean absolute error +- std in black."
+          + _joint_limit_note(behaviour))
 
     if curves:
         fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex=True, layout="constrained")

@@ -74,6 +74,8 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     assert curves["new"]["test_episode"] == [0, 2, 4]
     behaviour = json.loads((report / "behaviour_set.json").read_text())
     assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 2, 21)
+    # 20 iterations of pursuit at 4 px/iteration reach the +-20 deg range: the caption says so.
+    assert "range (71 px) after about 18 iterations" in (report / "index.html").read_text()
 
 
 def test_bad_inputs_are_clear_errors(run_dir, tmp_path, capsys):
