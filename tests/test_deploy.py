@@ -154,11 +154,13 @@ def test_two_nodes_then_one(cluster, tmp_path):
         assert worker(back).restarts >= 1 and back.server_restarts == 0 and proc.poll() is None
         assert worker(back).last_loss == worker(lost).last_loss  # what happened stays visible
     except TimeoutError as e:
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=90)
-        raise AssertionError(f"{e}; the launch printed:\n{out}") from e
+        timed_out = e
     else:
+        timed_out = None
+    finally:  # the launch is stopped whatever failed, and its output kept
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=90)
+    if timed_out:
+        raise AssertionError(f"{timed_out}; the launch printed:\n{out}") from timed_out
     assert proc.returncode == 0, out
     assert f"worker {victim} lost: its node {node2[:12]} died" in out
