@@ -34,19 +34,59 @@ class JsonlLogger:
 
 
 class TensorBoardLogger:
-    def __init__(self, log_dir: str | Path):
+    """Flushed by the writer's own thread every `flush_secs` (a flush per write cost the
+    parameter server ~1 ms per push), and at close."""
+
+    def __init__(self, log_dir: str | Path, flush_secs: float = 10.0):
         from torch.utils.tensorboard import SummaryWriter
 
-        self._writer = SummaryWriter(str(log_dir))
+        self._writer = SummaryWriter(str(log_dir), flush_secs=flush_secs)
 
     def write(self, values: dict[str, Any], step: int) -> None:
         for tag, value in values.items():
             if isinstance(value, (int, float)) and not isinstance(value, bool) and "/" in tag:
                 self._writer.add_scalar(tag, value, step)
-        self._writer.flush()
 
     def close(self) -> None:
         self._writer.close()
+
+
+class WindowMeanLogger:
+    """A lighter view: each number's mean over the records of every `seconds`, written
+    at the window's last step (29 scalars per pushed episode cost the parameter server
+    ~2 ms per push as separate TensorBoard events). The JSONL log keeps every record;
+    `write_through` writes one record as it is (an evaluation, at the episode it tested)."""
+
+    def __init__(self, inner: Logger, seconds: float = 2.0):
+        self.inner, self.seconds = inner, seconds
+        self._sums: dict[str, float] = {}
+        self._counts: dict[str, int] = {}
+        self._step = 0
+        self._started = 0.0
+
+    def write(self, values: dict[str, Any], step: int) -> None:
+        now = time.monotonic()
+        if not self._counts:
+            self._started = now
+        for key, value in values.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and "/" in key:
+                self._sums[key] = self._sums.get(key, 0.0) + value
+                self._counts[key] = self._counts.get(key, 0) + 1
+        self._step = step
+        if now - self._started >= self.seconds:
+            self.flush()
+
+    def write_through(self, values: dict[str, Any], step: int) -> None:
+        self.inner.write(values, step)
+
+    def flush(self) -> None:
+        if self._counts:
+            self.inner.write({k: self._sums[k] / n for k, n in self._counts.items()}, self._step)
+        self._sums, self._counts = {}, {}
+
+    def close(self) -> None:
+        self.flush()
+        self.inner.close()
 
 
 class MultiLogger:

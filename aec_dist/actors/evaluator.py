@@ -15,7 +15,7 @@ import torch
 
 from aec_dist.config import Config
 from aec_dist.learner.agent import Agent
-from aec_dist.learner.evaluation import test_error
+from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
 from aec_dist.learner.networks import AECNet
 from aec_dist.sim.env import BinocularHeadEnv
 
@@ -24,7 +24,7 @@ class Evaluator:
     def __init__(self, config: Config, server_name: str):
         torch.set_num_threads(1)
         self.config, self.server = config, ray.get_actor(server_name)
-        self.env = BinocularHeadEnv(config)
+        self.env = BinocularHeadEnv(config, frame_cache=EVAL_FRAME_CACHE)
         self.net = AECNet()
         self.agent = Agent(self.net)
 

@@ -34,7 +34,7 @@ class SimulatorWorker:
         self.env = BinocularHeadEnv(config)
         self.net = AECNet()
         self.agent = Agent(self.net)
-        self.buffer = ReplayBuffer(config.buffer_size)
+        self.buffer = ReplayBuffer(config.buffer_size, patches=True)
         self.restarts = 0  # as the server counts them: a new process cannot know
         hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker keeps its experience
@@ -62,13 +62,15 @@ class SimulatorWorker:
             self._register()
             self.server.restore_mirror.remote(self.index, **self.buffer.contents())
 
-    def _settle(self, pending, wait: bool) -> bool:
-        """Take the reply of the push in flight (if it has come, or waiting for it);
-        False when the run is over."""
-        if pending is None or not (wait or ray.wait([pending], timeout=0)[0]):
+    def _settle(self, pending, adopt: bool) -> bool:
+        """Wait for the reply of the push in flight; False when the run is over. Only the
+        synchronous loop takes the reply's weights: the asynchronous one asks for the newest
+        at the top of its loop anyway (one 4.5 MB fetch per episode, not two)."""
+        if pending is None:
             return True
         reply: PushReply = ray.get(pending)
-        self._adopt(reply.latest, reply.weights_ref)
+        if adopt:
+            self._adopt(reply.latest, reply.weights_ref)
         return not reply.stop
 
     def run(self) -> int:
@@ -77,13 +79,18 @@ class SimulatorWorker:
         synchronous = cfg.max_staleness == 0
         pending = None  # the push in flight: at most one (backpressure)
         played = 0
+        fetch_s = 0.0
+        self._push_cpu_s = 0.0
         while True:
+            cpu0 = time.process_time()
             if synchronous:
-                if not self._settle(pending, wait=True):
+                if not self._settle(pending, adopt=True):
                     return played
                 pending = None
             else:
+                fetch_start = time.perf_counter()
                 self._adopt(*ray.get(self.server.latest.remote()))
+                fetch_s = time.perf_counter() - fetch_start
             base = self.tag
             t0 = time.perf_counter()
             seed = int(self.rng.integers(2**31)) if played == 0 else None  # then the env's own stream
@@ -93,12 +100,19 @@ class SimulatorWorker:
             t1 = time.perf_counter()
             grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size), cfg.precision)
             t2 = time.perf_counter()
-            summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0, "perf/gradient_s": t2 - t1}
-            if not self._settle(pending, wait=True):
+            if not self._settle(pending, adopt=False):
                 return played
+            t3 = time.perf_counter()
+            # Wall times (they include waiting for the CPU when the cores are shared) and this
+            # process's CPU time for the cycle (with the previous push's serialisation).
+            summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0, "perf/gradient_s": t2 - t1,
+                       "perf/reply_wait_s": t3 - t2, "perf/fetch_s": fetch_s,
+                       "perf/cycle_cpu_s": time.process_time() - cpu0 + self._push_cpu_s}
+            cpu0 = time.process_time()
             pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,
                                                    magno=episode.magno, actions=episode.actions,
                                                    rewards=episode.rewards, summary=summary))
+            self._push_cpu_s = time.process_time() - cpu0
             played += 1
 
 

@@ -10,6 +10,7 @@ has drifted since: its level cancels.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,28 +86,39 @@ class Episode:
     """(T + 1, 3) ground-truth errors (pan, tilt, vergence) at each iteration, for monitoring."""
     losses: dict[str, float] = field(default_factory=dict)
     """Mean reconstruction loss over the episode's states, per pathway."""
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Where the episode's time went: "sim" (simulator: joints, render, retina), "act"
+    (the networks' looks and the rewards)."""
 
     def summary(self) -> dict[str, float]:
         """Per-episode numbers for the logs (errors at the episode's end, under epsilon-greedy)."""
         out = {f"errors/train_{j}": float(abs(self.errors[-1, i])) for i, j in enumerate(JOINTS)}
         out.update({f"rewards/{j}": float(self.rewards[:, i].mean()) for i, j in enumerate(JOINTS)})
         out.update({f"losses/episode_{k}": v for k, v in self.losses.items()})
+        out.update({f"perf/{k}_s": v for k, v in self.seconds.items()})
         return out
 
 
 def play_episode(env: BinocularHeadEnv, agent: Agent, rng: np.random.Generator, *, epsilon: float,
                  reward_kind: str, reward_scale: float, seed: int | None = None) -> Episode:
+    clock = time.perf_counter
+    t0 = clock()
     env.reset(seed=seed)
     magno = env.magno()
+    t1 = clock()
     look = agent.look(magno)
+    sim_s, act_s = t1 - t0, clock() - t1
     states, actions, rewards = [], [], []
     errors = [list(env.errors().values())]
     loss_sum = {"parvo": 0.0, "magno": 0.0}
     truncated = False
     while not truncated:
         action = choose(look.q, epsilon, rng)
+        t0 = clock()
         _, _, _, truncated, info = env.step(action)
+        t1 = clock()
         after = agent.look(env.magno())
+        sim_s, act_s = sim_s + t1 - t0, act_s + clock() - t1
         r_magno = reward(reward_kind, reward_scale, look.loss["magno"], after.loss["magno"])
         r_parvo = reward(reward_kind, reward_scale, look.loss["parvo"], after.loss["parvo"])
         states.append(magno)
@@ -119,4 +131,4 @@ def play_episode(env: BinocularHeadEnv, agent: Agent, rng: np.random.Generator, 
     n = len(actions)
     return Episode(magno=np.stack(states), actions=np.array(actions, dtype=np.int64),
                    rewards=np.array(rewards, dtype=np.float32), errors=np.array(errors),
-                   losses={k: v / n for k, v in loss_sum.items()})
+                   losses={k: v / n for k, v in loss_sum.items()}, seconds={"sim": sim_s, "act": act_s})

@@ -20,32 +20,43 @@ from aec_dist.sim.head import ACTIONS, JOINTS
 TEST_STARTS = (-4.0, -2.0, 2.0, 4.0)
 CONTROLLED_ERRORS = tuple(np.round(np.arange(-8.0, 8.01, 0.5), 2).tolist())
 BEHAVIOUR_STARTS = tuple(np.round(np.arange(-4.0, 4.01, 0.5), 2).tolist())
+EVAL_FRAME_CACHE = 10_000
+"""Retina frames a periodic evaluator's simulator keeps between evaluations (~120 MB; see
+BinocularHeadEnv's frame_cache)."""
 
 Progress = Callable[[int, int], None] | None
 
 
-def _trajectory(env: BinocularHeadEnv, agent: Agent, joint: str, error: float, stimulus: int,
-                distance: float, iterations: int) -> list[float]:
-    """The tested joint's error at iterations 0..iterations under the greedy policy."""
-    env.reset(options={"stimulus": stimulus, "distance": distance, f"{joint}_error": error})
-    errors = [env.errors()[joint]]
+def _lockstep(env: BinocularHeadEnv, agent: Agent, cases: list[tuple[str, float]], stimulus: int,
+              distance: float, iterations: int) -> list[list[float]]:
+    """For each (joint, start error): that joint's error at iterations 0..iterations under
+    the greedy policy. All cases show the same stimulus and play in lockstep: one batched
+    look per iteration (the same greedy actions as one look per case), one simulator whose
+    state switches between the cases (renders are per case, the texture is loaded once)."""
+    states, trajectories = [], []
+    for joint, error in cases:
+        env.reset(options={"stimulus": stimulus, "distance": distance, f"{joint}_error": error})
+        trajectories.append([env.errors()[joint]])
+        states.append(env.episode_state())
     for _ in range(iterations):
-        env.step(agent.look(env.magno()).q.argmax(axis=1))
-        errors.append(env.errors()[joint])
-    return errors
+        q = agent.look(np.stack([s.magno for s in states])).q  # (cases, 3 joints, 9)
+        for i, (joint, _) in enumerate(cases):
+            env.restore(states[i])
+            env.step(q[i].argmax(axis=1))
+            trajectories[i].append(env.errors()[joint])
+            states[i] = env.episode_state()
+    return trajectories
 
 
 def _runs(env, agent, starts, n_stimuli, distance, iterations, progress: Progress):
-    """errors[joint][start][stimulus] = trajectory; stimuli outermost (one texture load each)."""
+    """errors[joint][start][stimulus] = trajectory; per stimulus, all joints and starts in lockstep."""
     out = {j: [[None] * n_stimuli for _ in starts] for j in JOINTS}
-    total, done = n_stimuli * len(JOINTS) * len(starts), 0
+    cases = [(joint, start) for joint in JOINTS for start in starts]
     for k in range(n_stimuli):
-        for joint in JOINTS:
-            for i, start in enumerate(starts):
-                out[joint][i][k] = _trajectory(env, agent, joint, start, k, distance, iterations)
-                done += 1
-            if progress:
-                progress(done, total)
+        for (joint, start), trajectory in zip(cases, _lockstep(env, agent, cases, k, distance, iterations)):
+            out[joint][starts.index(start)][k] = trajectory
+        if progress:
+            progress((k + 1) * len(cases), n_stimuli * len(cases))
     return out
 
 

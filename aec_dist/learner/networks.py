@@ -11,6 +11,7 @@ then critics), so weights and gradients move between processes as one array.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,7 +61,8 @@ class Critic(nn.Module):
         flat = []
         for conv, c in zip(self.conv, codes):
             grid = c.reshape(c.shape[0], GRID, GRID, -1).permute(0, 3, 1, 2)  # (B, code, 7, 7)
-            flat.append(F.max_pool2d(F.leaky_relu(conv(grid), SLOPE), 2).flatten(1))
+            # pool, then LeakyReLU: the same numbers (it is increasing) on a quarter of the elements
+            flat.append(F.leaky_relu(F.max_pool2d(conv(grid), 2), SLOPE).flatten(1))
         return self.fc2(F.leaky_relu(self.fc1(torch.cat(flat, dim=1)), SLOPE))
 
 
@@ -84,10 +86,14 @@ class AECNet(nn.Module):
     def set_flat(self, flat: np.ndarray) -> None:
         if flat.shape != (self.n_params,) or flat.dtype != np.float32:
             raise ValueError(f"weights must be float32 of shape ({self.n_params},), got {flat.dtype} {flat.shape}")
-        if not flat.flags.writeable:  # e.g. zero-copy from Ray's object store
-            flat = flat.copy()
-        with torch.no_grad():
-            torch.nn.utils.vector_to_parameters(torch.from_numpy(flat), self.parameters())
+        with warnings.catch_warnings():  # a read-only array (Ray's zero-copy) is only read here
+            warnings.simplefilter("ignore", UserWarning)
+            source = torch.from_numpy(flat)
+        offset = 0
+        with torch.no_grad():  # in place: parameters own their storage, and their versions count the change
+            for p in self.parameters():
+                p.copy_(source[offset:offset + p.numel()].view_as(p))
+                offset += p.numel()
 
 
 @dataclass

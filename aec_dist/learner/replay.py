@@ -4,19 +4,28 @@ from __future__ import annotations
 
 import numpy as np
 
+from aec_dist.learner.update import GRID, PATCH_COLUMNS, pixel_patches
 from aec_dist.sim.retina import SIDE
 
 
 class ReplayBuffer:
     """A transition is (magno stack of s_t, action, reward per joint). The magno stack
     (2 scales, [L_t-1, R_t-1, L_t, R_t]) holds the parvo input too, so nothing is stored
-    twice: 24 KiB per transition."""
+    twice: 24 KiB per transition.
 
-    def __init__(self, capacity: int):
+    With `patches` (a learner's buffer), each transition is also kept cut into the
+    autoencoders' 8x8 patches (`update.pixel_patches`, 73.5 KiB more): a batch is then
+    one gather, where cutting 200 stacks again costs ~15 ms per update. A mirror that
+    only stores and returns transitions does without."""
+
+    def __init__(self, capacity: int, patches: bool = False):
         self.capacity = capacity
         self.magno = np.zeros((capacity, 2, 12, SIDE, SIDE), np.uint8)
         self.actions = np.zeros((capacity, 3), np.int64)
         self.rewards = np.zeros((capacity, 3), np.float32)
+        self.patches = None
+        if patches:
+            self.patches = np.zeros((2, capacity, GRID * GRID, PATCH_COLUMNS), np.uint8)
         self.size = 0
         self._next = 0
 
@@ -25,11 +34,12 @@ class ReplayBuffer:
 
     def add(self, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """Add transitions: magno (T, 2, 12, 32, 32), actions (T, 3), rewards (T, 3)."""
-        for t in range(len(actions)):
-            i = self._next
-            self.magno[i], self.actions[i], self.rewards[i] = magno[t], actions[t], rewards[t]
-            self._next = (i + 1) % self.capacity
-            self.size = min(self.size + 1, self.capacity)
+        slots = (self._next + np.arange(len(actions))) % self.capacity
+        self.magno[slots], self.actions[slots], self.rewards[slots] = magno, actions, rewards
+        if self.patches is not None:
+            self.patches[:, slots] = pixel_patches(magno).numpy()
+        self._next = int(slots[-1] + 1) % self.capacity if len(slots) else self._next
+        self.size = min(self.size + len(slots), self.capacity)
 
     def contents(self) -> dict[str, np.ndarray]:
         """Copies of the stored transitions, oldest first (the arguments of `add`)."""
@@ -37,9 +47,15 @@ class ReplayBuffer:
         return {"magno": self.magno[order], "actions": self.actions[order], "rewards": self.rewards[order]}
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
-        """Uniform over the stored transitions, with replacement: a batch is full from the
-        first episode on, and once 1000 are stored about 9 % of a batch of 200 are repeats."""
+        """`batch_size` draws, uniform over the stored transitions, with replacement: a
+        batch is full from the first episode on, and once 1000 are stored about 9 % of a
+        batch of 200 are repeats. Each distinct transition drawn comes once, with `counts`
+        (how often it was drawn; they sum to batch_size): the update weighs it by that."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = rng.integers(0, self.size, size=batch_size)
-        return {"magno": self.magno[idx], "actions": self.actions[idx], "rewards": self.rewards[idx]}
+        idx, counts = np.unique(rng.integers(0, self.size, size=batch_size), return_counts=True)
+        batch = {"magno": self.magno[idx], "actions": self.actions[idx], "rewards": self.rewards[idx],
+                 "counts": counts}
+        if self.patches is not None:
+            batch["patches"] = self.patches[:, idx]
+        return batch

@@ -16,7 +16,7 @@ import torch
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
-from aec_dist.learner.evaluation import test_error
+from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam, compute_gradients
@@ -35,10 +35,10 @@ class Trainer:
         self.version = 0
         self.episodes = 0
         self.adam = Adam(self.net.n_params, self.net.n_ae_params, config.ae_lr, config.critic_lr)
-        self.buffer = ReplayBuffer(config.buffer_size)
+        self.buffer = ReplayBuffer(config.buffer_size, patches=True)
         self.rng = worker_rng(config.seed, 0)  # the same stream as distributed worker 0
         self.env = BinocularHeadEnv(config)
-        self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli)
+        self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli, frame_cache=EVAL_FRAME_CACHE)
         self.agent = Agent(self.net)
         self.last_test: dict | None = None
         self._seeded = False

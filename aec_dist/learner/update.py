@@ -8,6 +8,7 @@ single-process trainer (both) or a test.
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any
 
 import numpy as np
@@ -44,46 +45,161 @@ def resolve_precision(precision: str) -> str:
     return "bf16" if native else "fp32"
 
 
-def pixel_patches(magno: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """(B, 2 scales, 12, 32, 32) uint8 -> (2 scales, B * 49, 768) pixel values: the magno
-    patches, each row one 8x8 patch flattened as (channel, y, x). Converted first (a
-    contiguous pass over a third of the bytes), then cut (measured fastest here)."""
-    b = magno.shape[0]
-    u = magno.to(dtype).unfold(3, PATCH, STRIDE).unfold(4, PATCH, STRIDE)  # (B, 2, 12, 7, 7, 8, 8)
-    return u.permute(1, 0, 3, 4, 2, 5, 6).reshape(2, b * GRID * GRID, 12 * PATCH * PATCH)
-
-
-def patch_matrices(magno: torch.Tensor) -> torch.Tensor:
-    """The same patches in the networks' input range [-1, 1] (float32)."""
-    return pixel_patches(magno).mul_(1 / PIXEL).sub_(1.0)
-
-
+PIXEL = 127.5
+"""Patches enter the networks as raw pixel values x (0..255, exact in bf16); the input
+p = x / 127.5 - 1 is folded into the first layer's weights and the target into the
+decoder's, so no pass over a patch matrix is spent on scaling."""
+PATCH_COLUMNS = 12 * PATCH * PATCH
 PARVO_COLUMNS = slice(6 * PATCH * PATCH, 12 * PATCH * PATCH)
 """The parvo input [L_t, R_t] is magno channels 6..11: these columns of a magno patch row
 (a strided view, no copy)."""
+CHUNK = 40
+"""Samples per pass of the update (40 x 49 = 1960 patch rows): each layer's activations
+of a chunk stay in the core's L2 cache between the GEMMs that read them, and no pass
+allocates (and page-faults) tens of MB."""
 
 
-def _patches(rows: torch.Tensor, pathway: str, s: int) -> torch.Tensor:
-    return rows[s] if pathway == "magno" else rows[s][:, PARVO_COLUMNS]
+def pixel_patches(magno: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(B, 2 scales, 12, 32, 32) uint8 -> (2 scales, B, 49, 768) uint8: each sample's
+    magno patches, one row per 8x8 patch of the 7x7 grid, flattened as (channel, y, x).
+    The replay buffer keeps its transitions in this form too (see ReplayBuffer)."""
+    m = torch.as_tensor(magno)
+    b = m.shape[0]
+    u = m.unfold(3, PATCH, STRIDE).unfold(4, PATCH, STRIDE)  # (B, 2, 12, 7, 7, 8, 8)
+    return u.permute(1, 0, 3, 4, 2, 5, 6).reshape(2, b, GRID * GRID, PATCH_COLUMNS)
+
+
+def _columns(rows: torch.Tensor, pathway: str) -> torch.Tensor:
+    return rows if pathway == "magno" else rows[:, PARVO_COLUMNS]
+
+
+def _leaky_backward(grad: torch.Tensor, activation: torch.Tensor) -> torch.Tensor:
+    """grad * LeakyReLU'(z), read off the activation (its sign is z's)."""
+    return torch.ops.aten.leaky_relu_backward(grad, activation, SLOPE, True)
+
+
+class FoldedAutoencoder:
+    """One patch autoencoder's weights arranged for GEMMs on pixel patches x (N, K), in a
+    compute dtype (fp32 or bf16; the GEMMs accumulate in fp32 either way).
+
+    - layer 1: z1 = (w1 / 127.5) x + (b1 - w1 1), the input scaling folded in;
+    - layer 2 has one extra output fixed at 1 (zero weights, bias 1; LeakyReLU(1) = 1): the
+      codes come out as [a2 | 1], so the decoder's bias and its gradient ride on GEMMs;
+    - decoder: err = x - 127.5 (w3 a2 + b3 + 1) = x - [a2 | 1] W3o^T, one GEMM with x as
+      its C operand: err is -127.5 (reconstruction - p), p in the networks' [-1, 1] units."""
+
+    def __init__(self, ae: PatchAutoencoder, dtype: torch.dtype):
+        w1, b1 = ae.enc1.weight.detach(), ae.enc1.bias.detach()
+        w2, b2 = ae.enc2.weight.detach(), ae.enc2.bias.detach()
+        w3, b3 = ae.dec.weight.detach(), ae.dec.bias.detach()
+        code, hidden = w2.shape
+        self.code = code
+        self.w1t = (w1 / PIXEL).t().to(dtype)
+        self.b1 = (b1 - w1.sum(1)).to(dtype)
+        w2o = torch.cat([w2, torch.zeros(1, hidden)])  # (code + 1, hidden)
+        self.w2o = w2o.to(dtype)  # for the backward
+        self.w2ot = w2o.t().to(dtype)
+        self.b2o = torch.cat([b2, torch.ones(1)]).to(dtype)
+        self.neg_w3ot = torch.cat([w3, (b3 + 1)[:, None]], dim=1).mul_(-PIXEL).t().contiguous().to(dtype)
+        self.w3o = torch.cat([w3, torch.zeros(w3.shape[0], 1)], dim=1).to(dtype)  # (K, code + 1), backward
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (N, K) pixel patches -> [codes | 1] (N, code + 1), err (N, K)."""
+        a1 = F.leaky_relu_(torch.addmm(self.b1, x, self.w1t), SLOPE)
+        a2o = F.leaky_relu_(torch.addmm(self.b2o, a1, self.w2ot), SLOPE)
+        return a2o, torch.addmm(x, a2o, self.neg_w3ot)
+
+
+class _GradientSums:
+    """One autoencoder's backward over chunks: unscaled sums, scaled once at the end.
+    (Keeping the hidden layer transposed, so that every GEMM's first operand is contiguous,
+    was faster alone and not within a whole update: not kept.)"""
+
+    def __init__(self, ae: PatchAutoencoder, dtype: torch.dtype):
+        self.folded = FoldedAutoencoder(ae, dtype)
+        hidden, k = ae.enc1.weight.shape
+        self.g1 = torch.zeros(hidden, k)
+        self.s1 = torch.zeros(hidden)
+        self.g2 = torch.zeros(self.folded.code + 1, hidden)
+        self.s2 = torch.zeros(self.folded.code + 1)
+        self.g3 = torch.zeros(self.folded.code + 1, k)
+        self.squares = torch.zeros((), dtype=torch.float64)
+        self.elements = 0
+
+    def add(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """Forward and backward of one chunk x (N, K), each row counted `weight` (N, 1)
+        times (default once); returns the chunk's codes (N, code). Every gradient is
+        linear in err, so weighting the two small matrices err meets (the codes for the
+        decoder's gradient, the code-layer deltas) weights it all."""
+        f = self.folded
+        a1 = F.leaky_relu_(torch.addmm(f.b1, x, f.w1t), SLOPE)
+        a2o = F.leaky_relu_(torch.addmm(f.b2o, a1, f.w2ot), SLOPE)
+        err = torch.addmm(x, a2o, f.neg_w3ot)
+        # (the bf16 sum of squares is ~0.3 % off: reporting only)
+        squares = torch.linalg.vector_norm(err, dim=1).double().square()
+        if weight is None:
+            self.squares += squares.sum()
+            self.elements += err.numel()
+            self.g3 += torch.mm(a2o.t(), err)  # [dw3^T; db3] up to the scale
+            d = _leaky_backward(torch.mm(err, f.w3o), a2o)  # its last column is 0 (w3o's zero column)
+        else:
+            self.squares += (squares * weight[:, 0].double()).sum()
+            self.elements += float(weight.sum()) * err.shape[1]
+            self.g3 += torch.mm((a2o * weight).t(), err)
+            d = _leaky_backward(torch.mm(err, f.w3o), a2o).mul_(weight)
+        self.g2 += torch.mm(d.t(), a1)
+        self.s2 += d.sum(0)
+        d = _leaky_backward(torch.mm(d, f.w2o), a1)
+        self.g1 += torch.mm(d.t(), x)
+        self.s1 += d.sum(0)
+        return a2o[:, :f.code]
+
+    def result(self, weight: float) -> tuple[float, list[torch.Tensor]]:
+        """The MSE (in [-1, 1] units, as SPEC §6) and the gradients of weight * MSE w.r.t.
+        (enc1.weight, enc1.bias, enc2.weight, enc2.bias, dec.weight, dec.bias), fp32."""
+        mse = float(self.squares) / (PIXEL**2 * self.elements)
+        # d(weight * MSE)/d(reconstruction in [-1, 1] units) = scale * 127.5 (r - p) = -scale * err
+        scale = -2.0 * weight / (PIXEL * self.elements)
+        c = self.folded.code
+        g_b1 = self.s1 * scale
+        # dz1^T p = dz1^T x / 127.5 - (dz1^T 1) 1^T
+        g_w1 = self.g1.mul_(scale / PIXEL).sub_(g_b1[:, None])
+        return mse, [g_w1, g_b1, self.g2[:c] * scale, self.s2[:c] * scale,
+                     self.g3[:c].t() * scale, self.g3[c] * scale]
 
 
 @torch.no_grad()
-def autoencode(net: AECNet, magno: torch.Tensor) -> tuple[dict[str, list[torch.Tensor]], dict[str, torch.Tensor]]:
+def autoencode(net: AECNet, magno: torch.Tensor | np.ndarray) -> tuple[dict[str, list[torch.Tensor]], dict[str, torch.Tensor]]:
     """For acting (always fp32: the reward is a small difference of two losses).
     magno: (B, 2 scales, 12, 32, 32) uint8 -> codes per pathway (one per scale, (B, 49,
     code)) and each sample's reconstruction loss per pathway_scale, (B,)."""
-    b = magno.shape[0]
-    rows = patch_matrices(magno)
-    codes: dict[str, list[torch.Tensor]] = {}
+    rows = pixel_patches(magno).to(torch.float32)
+    b = rows.shape[1]
+    folded = _folded(net)
+    codes: dict[str, list[torch.Tensor]] = {p: [] for p in PATHWAYS}
     recon_loss: dict[str, torch.Tensor] = {}
-    for pathway in PATHWAYS:
-        codes[pathway] = []
-        for s, scale in enumerate(SCALES):
-            p = _patches(rows, pathway, s)
-            code, recon = net.ae[f"{pathway}_{scale}"](p)
-            codes[pathway].append(code.reshape(b, GRID * GRID, -1))
-            recon_loss[f"{pathway}_{scale}"] = (recon - p).pow_(2).reshape(b, -1).mean(dim=1)
+    for s, scale in enumerate(SCALES):
+        x = rows[s].view(b * GRID * GRID, PATCH_COLUMNS)
+        for pathway in PATHWAYS:
+            f = folded[f"{pathway}_{scale}"]
+            a2o, err = f.forward(_columns(x, pathway))
+            codes[pathway].append(a2o[:, :f.code].reshape(b, GRID * GRID, f.code))
+            recon_loss[f"{pathway}_{scale}"] = err.reshape(b, -1).square().mean(dim=1) / PIXEL**2
     return codes, recon_loss
+
+
+def _folded(net: AECNet) -> dict[str, FoldedAutoencoder]:
+    """The acting weights in fp32, folded once per weight change (tensor versions count
+    every in-place change, whoever makes it)."""
+    params = net.__dict__.get("_ae_parameters")
+    if params is None:
+        params = net.__dict__["_ae_parameters"] = list(net.ae.parameters())
+    key = tuple((id(p), p._version) for p in params)
+    cache = net.__dict__.get("_folded_cache")
+    if cache is None or cache[0] != key:
+        cache = (key, {name: FoldedAutoencoder(ae, torch.float32) for name, ae in net.ae.items()})
+        net.__dict__["_folded_cache"] = cache
+    return cache[1]
 
 
 def pathway_loss(recon_loss: dict[str, torch.Tensor], pathway: str) -> torch.Tensor:
@@ -96,85 +212,59 @@ def q_values(net: AECNet, codes: dict[str, list[torch.Tensor]]) -> dict[str, tor
     return {j: net.critic[j]([c.detach() for c in codes[CRITIC_PATHWAY[j]]]) for j in JOINTS}
 
 
-def _leaky_backward(grad: torch.Tensor, activation: torch.Tensor) -> torch.Tensor:
-    """grad * LeakyReLU'(z), read off the activation (its sign is z's)."""
-    return torch.ops.aten.leaky_relu_backward(grad, activation, SLOPE, True)
-
-
-PIXEL = 127.5
-"""Patches enter the update as raw pixel values x (0..255, exact in bf16); the network's
-input p = x / 127.5 - 1 is folded into the first layer's weights and the target into
-the decoder's, so no pass over the patch matrix is spent on scaling."""
-
-
-def autoencoder_gradients(ae: PatchAutoencoder, x: torch.Tensor, weight: float
-                          ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    """Forward and backward of one patch autoencoder by hand: seven GEMMs on the pixel
-    patch matrix x (N, K), a copy, a dot and a GEMV over it, no autograd graph. Returns
-    the MSE (in [-1, 1] units, as SPEC §6), the codes (N, code) and the gradients of
-    weight * MSE w.r.t. (enc1.weight, enc1.bias, enc2.weight, enc2.bias, dec.weight,
-    dec.bias), in fp32.
-
-    In bf16, x, activations and GEMM outputs are bf16 (the GEMMs accumulate in fp32);
-    the weights stay fp32 and are cast for the products; gradients come out fp32."""
-    dt = x.dtype
-    w1, b1 = ae.enc1.weight.detach(), ae.enc1.bias.detach()
-    w2, b2 = ae.enc2.weight.detach(), ae.enc2.bias.detach()
-    w3, b3 = ae.dec.weight.detach(), ae.dec.bias.detach()
-    # z1 = w1 (x / 127.5 - 1) + b1 = (w1 / 127.5) x + (b1 - w1 1)
-    a1 = F.leaky_relu(torch.addmm((b1 - w1.sum(1)).to(dt), x, (w1 / PIXEL).t().to(dt)), SLOPE)
-    a2 = F.leaky_relu(torch.addmm(b2.to(dt), a1, w2.t().to(dt)), SLOPE)  # the codes
-    n, code = a2.shape
-    # Reconstruction in pixel units, 127.5 (w3 a2 + b3 + 1), minus x, in one GEMM: the bias
-    # rides on a column of ones, x enters as the GEMM's C with beta = -1.
-    a2_ones = torch.ones(n, code + 1, dtype=dt)
-    a2_ones[:, :code] = a2
-    w3_b3 = torch.cat([w3, (b3 + 1)[:, None]], dim=1).mul_(PIXEL).to(dt)
-    diff = torch.addmm(x, a2_ones, w3_b3.t(), beta=-1)  # 127.5 * (reconstruction - p)
-    flat = diff.view(-1)
-    # (bf16 dot is slow on the CPU; the bf16 sum of squares is ~0.3 % off, reporting only)
-    squares = torch.dot(flat, flat) if dt == torch.float32 else flat.square().sum()
-    mse = squares.float() / (PIXEL**2 * flat.numel())
-    scale = 2.0 * weight / (PIXEL * flat.numel())  # d(weight * MSE)/d(reconstruction) = scale * diff
-    ones = torch.ones(n, dtype=dt)
-    g_w3, g_b3 = torch.mm(diff.t(), a2), torch.mv(diff.t(), ones)
-    d = _leaky_backward(torch.mm(diff, w3.to(dt)), a2)
-    g_w2, g_b2 = torch.mm(d.t(), a1), torch.mv(d.t(), ones)
-    d = _leaky_backward(torch.mm(d, w2.to(dt)), a1)
-    g_b1 = torch.mv(d.t(), ones).float().mul_(scale)
-    # dz1^T p = dz1^T x / 127.5 - db1 (x) 1
-    g_w1 = torch.mm(d.t(), x).float().mul_(scale / PIXEL).sub_(g_b1[:, None])
-    grads = [g_w1, g_b1] + [g.float().mul_(scale) for g in (g_w2, g_b2, g_w3, g_b3)]
-    return mse, a2, grads
-
-
 def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str = "fp32"
                       ) -> tuple[np.ndarray, dict[str, float]]:
     """The gradient of all losses (both pathways' reconstruction losses, the three
     critics' Huber losses) w.r.t. the net's parameters, as one float32 vector in the
     net's layout order, and the loss values (`losses/...`).
 
-    batch: magno (B, 2, 12, 32, 32) uint8, actions (B, 3) int64, rewards (B, 3) float32."""
-    b = batch["magno"].shape[0]
-    rows = pixel_patches(torch.from_numpy(batch["magno"]), COMPUTE_DTYPE[resolve_precision(precision)])
+    batch: magno (B, 2, 12, 32, 32) uint8, actions (B, 3) int64, rewards (B, 3) float32;
+    optionally patches (2, B, 49, 768) uint8 (`pixel_patches` of magno, which the replay
+    buffer keeps: then they are not cut again) and counts (B,) int: how often each
+    transition was drawn (the buffer draws with replacement and sends each distinct one
+    once: the losses are the means over all draws, computed on ~9 % fewer rows)."""
+    dtype = COMPUTE_DTYPE[resolve_precision(precision)]
+    patches = batch.get("patches")
+    patches = pixel_patches(batch["magno"]) if patches is None else torch.as_tensor(patches)
+    b = patches.shape[1]
+    counts = batch.get("counts")
+    repeated = counts is not None and bool((np.asarray(counts) != 1).any())
+    row_weight = (torch.as_tensor(counts).to(dtype).repeat_interleave(GRID * GRID)[:, None]
+                  if repeated else None)
+    sums = {name: _GradientSums(ae, dtype) for name, ae in net.ae.items()}
+    code_chunks: dict[str, list[torch.Tensor]] = {name: [] for name in net.ae}
+    for start in range(0, b, CHUNK):
+        weight = None if row_weight is None else row_weight[start * GRID * GRID:(start + CHUNK) * GRID * GRID]
+        for s, scale in enumerate(SCALES):
+            x = patches[s, start:start + CHUNK].to(dtype).view(-1, PATCH_COLUMNS)
+            for pathway in PATHWAYS:
+                name = f"{pathway}_{scale}"
+                code_chunks[name].append(sums[name].add(_columns(x, pathway), weight))
     grads: dict[str, list[torch.Tensor]] = {}
     codes: dict[str, list[torch.Tensor]] = {p: [] for p in PATHWAYS}
     metrics: dict[str, float] = {}
     for pathway in PATHWAYS:
-        for s, scale in enumerate(SCALES):
+        for scale in SCALES:
             name = f"{pathway}_{scale}"
             # the pathway loss is the mean of its two scales: each scale's MSE weighs 1/2
-            mse, code, grads[name] = autoencoder_gradients(net.ae[name], _patches(rows, pathway, s), 0.5)
-            codes[pathway].append(code.float().reshape(b, GRID * GRID, -1))
-            metrics[f"losses/ae_{name}"] = float(mse)
+            metrics[f"losses/ae_{name}"], grads[name] = sums[name].result(0.5)
+            codes[pathway].append(torch.cat(code_chunks[name]).reshape(b, GRID * GRID, -1))
         metrics[f"losses/ae_{pathway}"] = (metrics[f"losses/ae_{pathway}_fine"]
                                            + metrics[f"losses/ae_{pathway}_coarse"]) / 2
     actions = torch.from_numpy(batch["actions"])
     rewards = torch.from_numpy(batch["rewards"])
     critic_loss = []
-    for i, (joint, q) in enumerate(q_values(net, codes).items()):
-        taken = q.gather(1, actions[:, i:i + 1]).squeeze(1)
-        loss = F.huber_loss(taken, rewards[:, i])  # gamma = 0: the target is the reward
+    # The critics' products in the compute dtype too (autocast casts their weights; the
+    # codes already are); the Huber loss in fp32.
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        q_by_joint = q_values(net, codes)
+    draws = torch.as_tensor(counts, dtype=torch.float32) if repeated else None
+    for i, (joint, q) in enumerate(q_by_joint.items()):
+        taken = q.float().gather(1, actions[:, i:i + 1]).squeeze(1)
+        if draws is None:
+            loss = F.huber_loss(taken, rewards[:, i])  # gamma = 0: the target is the reward
+        else:
+            loss = (F.huber_loss(taken, rewards[:, i], reduction="none") * draws).sum() / draws.sum()
         critic_loss.append(loss)
         metrics[f"losses/critic_{joint}"] = float(loss.detach())
     critic_params = list(net.critic.parameters())
@@ -185,8 +275,10 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
 
 
 class Adam:
-    """torch.optim.Adam (single-tensor path, same operations in the same order) on the
-    flat parameter vector, with two learning-rate groups: autoencoders, critics."""
+    """torch.optim.Adam(fused=True) on the flat parameter vector, with two learning-rate
+    groups (autoencoders, critics): torch's fused CPU kernel, one pass over the four
+    vectors (0.75 ms for 1.1 M parameters here, where the single-tensor path's eight
+    passes took 3.9 ms), bit for bit what torch.optim.Adam(fused=True) computes."""
 
     def __init__(self, n_params: int, n_ae_params: int, ae_lr: float, critic_lr: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
@@ -197,20 +289,16 @@ class Adam:
         self.exp_avg_sq = torch.zeros(n_params)
 
     def step(self, params: np.ndarray, grad: np.ndarray) -> None:
-        """Update params (float32 numpy vector) in place."""
-        beta1, beta2 = self.betas
+        """Update params (float32 numpy vector) in place; grad is only read."""
         self.step_count += 1
-        step = float(self.step_count)
-        if not grad.flags.writeable:  # e.g. zero-copy from Ray's object store
-            grad = grad.copy()
-        p_all, g_all = torch.from_numpy(params), torch.from_numpy(grad)
+        with warnings.catch_warnings():  # a read-only gradient (Ray's zero-copy) is only read
+            warnings.simplefilter("ignore", UserWarning)
+            p_all, g_all = torch.from_numpy(params), torch.from_numpy(grad)
+        step = torch.tensor(float(self.step_count))
         for sl, lr in self.groups:
-            param, g, m, v = p_all[sl], g_all[sl], self.exp_avg[sl], self.exp_avg_sq[sl]
-            m.lerp_(g, 1 - beta1)
-            v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-            step_size = lr / (1 - beta1 ** step)
-            denom = (v.sqrt() / (1 - beta2 ** step) ** 0.5).add_(self.eps)
-            param.addcdiv_(m, denom, value=-step_size)
+            torch._fused_adam_([p_all[sl]], [g_all[sl]], [self.exp_avg[sl]], [self.exp_avg_sq[sl]], [], [step],
+                               lr=lr, beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps,
+                               amsgrad=False, maximize=False)
 
     def state_dict(self) -> dict[str, Any]:
         return {"step": self.step_count, "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}

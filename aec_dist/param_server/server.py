@@ -34,7 +34,7 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam
-from aec_dist.logs import read_jsonl, run_logger
+from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
 
@@ -86,7 +86,9 @@ class ParameterServer:
                                 "time": time.time() if source else 0.0}
         self.history = self._history_from_log()
         self._block: list[dict[str, float]] = []
-        self.logger = run_logger(self.run_dir, config.tensorboard)
+        self.log = JsonlLogger(self.run_dir / "metrics.jsonl")  # every record: the source of truth
+        self.tensorboard = (WindowMeanLogger(TensorBoardLogger(self.run_dir / "tensorboard"))
+                            if config.tensorboard else None)
         self.metrics = RunMetrics(run_id)
         self._published: tuple[int, list] | None = None
 
@@ -159,7 +161,9 @@ class ParameterServer:
         record = {**push.summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
-        self.logger.write(record, self.counters["episodes"])
+        self.log.write(record, self.counters["episodes"])
+        if self.tensorboard is not None:
+            self.tensorboard.write(record, self.counters["episodes"])
         self.metrics.on_push(push.worker, reason, staleness, self.version, push.summary, rates)
         if reason == "applied" and self.version % self.config.checkpoint_every == 0:
             self._save()
@@ -179,7 +183,8 @@ class ParameterServer:
         with self._lock:
             version = self.version
             if self._published is None or self._published[0] != version:
-                self._published = (version, [ray.put(Weights(version=version, flat=self.flat.copy()))])
+                # (put serialises a copy at once, under the lock: no copy of our own is needed)
+                self._published = (version, [ray.put(Weights(version=version, flat=self.flat))])
             return WeightsTag(self.incarnation, version), self._published[1]
 
     @ray.method(concurrency_group="control")
@@ -213,7 +218,9 @@ class ParameterServer:
         with self._lock:
             self.history["tests"].append({"step": result["episode"], **values})
         self.metrics.on_test(result)
-        self.logger.write(values, result["episode"])
+        self.log.write(values, result["episode"])
+        if self.tensorboard is not None:
+            self.tensorboard.write_through(values, result["episode"])
 
     @ray.method(concurrency_group="control")
     def save_checkpoint(self) -> dict:
@@ -283,7 +290,9 @@ class ParameterServer:
 
     @ray.method(concurrency_group="control")
     def close(self) -> None:
-        self.logger.close()
+        self.log.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
 
 
 def actor_name(run_id: str) -> str:

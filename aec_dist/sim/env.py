@@ -9,7 +9,10 @@ so `step` returns 0.0.
 
 from __future__ import annotations
 
+import collections
+import copy
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -32,6 +35,22 @@ def observation(magno: np.ndarray) -> dict[str, np.ndarray]:
             "magno_fine": magno[0], "magno_coarse": magno[1]}
 
 
+@dataclass
+class EpisodeState:
+    """Everything a controlled episode's next step depends on (`episode_state`/`restore`):
+    the evaluation plays many episodes of one stimulus in lockstep on one simulator."""
+
+    head: Any
+    iteration: int
+    distance: float
+    screen_speed: np.ndarray
+    quarter_turns: int
+    test_stimulus: int
+    current: np.ndarray
+    magno: np.ndarray
+    images: Any
+
+
 class BinocularHeadEnv(gym.Env):
     """reset() starts an episode, step(action) moves the three joints one iteration.
 
@@ -43,8 +62,14 @@ class BinocularHeadEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, config: Config | None = None, stimuli: StimulusSet | None = None):
+    def __init__(self, config: Config | None = None, stimuli: StimulusSet | None = None, frame_cache: int = 0):
+        """frame_cache: keep this many retina frames of controlled episodes (12 KiB each),
+        least recently used first out: an evaluator's episodes repeat many of their states
+        from one evaluation to the next (every reset's two frames, and whatever the greedy
+        policy does alike), and a render costs ~3.4 ms."""
         self.config = config or Config()
+        self._frames: collections.OrderedDict | None = collections.OrderedDict() if frame_cache else None
+        self._frame_cache_size = frame_cache
         self.stimuli = stimuli if stimuli is not None else StimulusSet(self.config.stimuli)
         self.head = Head(self.config.pan_tilt_range_deg, self.config.vergence_max_deg)
         self.scene = Scene(self.config.screen_width_deg)
@@ -56,12 +81,14 @@ class BinocularHeadEnv(gym.Env):
         self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
         self._turns_left: list[int] = []
         self._crop_name = ""
+        self._test_stimulus = -1  # the test stimulus on the screen, -1 for a training crop
         self.quarter_turns = 0
         self.iteration = 0
         self.distance = self.config.eval_distance
         self.screen_speed = np.zeros(2)
         self.stimulus_name = ""
         self.images: tuple[np.ndarray, np.ndarray] | None = None
+        self._magno: np.ndarray | None = None
 
     # --- episode ---
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -96,9 +123,8 @@ class BinocularHeadEnv(gym.Env):
         self.iteration = 0
         # Two frames before the first decision: the screen starts straight ahead and
         # makes one move while the eyes rest, so the first magno input shows motion.
-        self.scene.set_screen(0.0, 0.0, self.quarter_turns)
-        previous = self._look()
-        self._current = self._advance_screen_and_look()
+        previous = self._look_at(0)
+        self._current = self._look_at(1)
         self._magno = magno_stack(previous, self._current)
         return observation(self._magno), self._info()
 
@@ -108,7 +134,7 @@ class BinocularHeadEnv(gym.Env):
             raise ValueError(f"action must be 3 indices in [0, {len(ACTIONS) - 1}], got {action!r}")
         self.head.apply(action)
         self.iteration += 1
-        previous, self._current = self._current, self._advance_screen_and_look()
+        previous, self._current = self._current, self._look_at(self.iteration + 1)
         self._magno = magno_stack(previous, self._current)
         truncated = self.iteration >= self.config.episode_length
         return observation(self._magno), 0.0, False, truncated, self._info()
@@ -120,13 +146,31 @@ class BinocularHeadEnv(gym.Env):
                 "tilt": s.tilt_speed - float(self.screen_speed[1]),
                 "vergence": s.vergence - fixation_vergence_px(self.distance)}
 
+    def episode_state(self) -> EpisodeState:
+        """A copy of the state of a controlled episode (reset with options)."""
+        if self._test_stimulus < 0:
+            raise ValueError("only controlled episodes (reset with a test stimulus) can be saved and restored")
+        return EpisodeState(copy.copy(self.head.state), self.iteration, self.distance, self.screen_speed.copy(),
+                            self.quarter_turns, self._test_stimulus, self._current, self._magno, self.images)
+
+    def restore(self, state: EpisodeState) -> None:
+        """Continue the controlled episode `state` was saved from (its test stimulus shown again if need be)."""
+        self._set_stimulus(state.test_stimulus)
+        self.head.state = copy.copy(state.head)
+        self.iteration, self.distance, self.quarter_turns = state.iteration, state.distance, state.quarter_turns
+        self.screen_speed = state.screen_speed.copy()
+        self._current, self._magno, self.images = state.current, state.magno, state.images
+
     def magno(self) -> np.ndarray:
         """The current magno stack (2 scales, 12, 32, 32) uint8: the replay's compact form."""
         return self._magno
 
     def render(self) -> np.ndarray:
         """Both eyes' 96x96 images side by side (left | right)."""
-        assert self.images is not None, "call reset() first"
+        assert self._magno is not None, "call reset() first"
+        if self.images is None:  # the current frame came from the frame cache
+            self._place_screen(self.iteration + 1)
+            self.images = self.scene.render(self.head.state, self.distance)
         return np.concatenate(self.images, axis=1)
 
     def close(self) -> None:
@@ -141,6 +185,7 @@ class BinocularHeadEnv(gym.Env):
         """Training episodes: a new textured crop every VIEWS_PER_TEXTURE episodes, shown
         turned by a different multiple of 90 degrees each time (a texture load costs ~20 ms,
         five iterations' rendering; the turns also balance horizontal and vertical structure)."""
+        self._test_stimulus = -1
         if not self._turns_left:
             crop, self._crop_name = self.stimuli.random_crop(rng)
             self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
@@ -160,13 +205,33 @@ class BinocularHeadEnv(gym.Env):
             self._test_textures[k] = (texture, f"test{k}:{name}")
         texture, self.stimulus_name = self._test_textures[k]
         self.scene.set_texture(texture, key=("test", k))
+        self._test_stimulus = k
 
-    def _advance_screen_and_look(self) -> np.ndarray:
-        # Frame t shows the screen after t + 1 moves (frame -1 is the start, straight ahead).
-        moves = self.iteration + 1
-        self.scene.set_screen(self.screen_speed[0] * moves, self.screen_speed[1] * moves, self.quarter_turns)
-        return self._look()
+    def _place_screen(self, moves: int) -> tuple[float, float]:
+        """Frame t shows the screen after t + 1 moves (frame -1, before the first decision,
+        shows it at the start, straight ahead)."""
+        azimuth, elevation = float(self.screen_speed[0] * moves), float(self.screen_speed[1] * moves)
+        self.scene.set_screen(azimuth, elevation, self.quarter_turns)
+        return azimuth, elevation
 
-    def _look(self) -> np.ndarray:
+    def _look_at(self, moves: int) -> np.ndarray:
+        """The retina frame with the screen after `moves` moves. A controlled episode's
+        frame is a function of (test stimulus, turn, distance, screen position, pan, tilt,
+        vergence) only: with a frame cache, one seen before is not rendered again."""
+        pose = self._place_screen(moves)
+        key = None
+        if self._frames is not None and self._test_stimulus >= 0:
+            s = self.head.state
+            key = (self._test_stimulus, self.quarter_turns, self.distance, *pose, s.pan, s.tilt, s.vergence)
+            frame = self._frames.get(key)
+            if frame is not None:
+                self._frames.move_to_end(key)
+                self.images = None  # rendered again if render() asks for them
+                return frame
         self.images = self.scene.render(self.head.state, self.distance)
-        return retina_frame(*self.images)
+        frame = retina_frame(*self.images)
+        if key is not None:
+            self._frames[key] = frame
+            if len(self._frames) > self._frame_cache_size:
+                self._frames.popitem(last=False)
+        return frame

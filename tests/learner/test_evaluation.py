@@ -13,17 +13,30 @@ from aec_dist.sim.head import ACTIONS
 
 
 class Oracle(Agent):
-    """Cheats with the ground truth: picks, per joint, the action that zeroes its error."""
+    """Cheats with the ground truth: picks, per joint, the action that zeroes its error.
+    The evaluation looks at a batch of observations from episodes played in lockstep, so
+    the oracle remembers the ground truth behind every observation the simulator made."""
 
     def __init__(self, env):
         super().__init__(init_weights(0)[0])
-        self.env = env
+        self.truth: dict[bytes, np.ndarray] = {}
+        for name in ("reset", "step"):
+            original = getattr(env, name)
+
+            def recorded(*args, _original=original, **kwargs):
+                out = _original(*args, **kwargs)
+                self.truth[env.magno().tobytes()] = np.array(list(env.errors().values()))
+                return out
+
+            setattr(env, name, recorded)
 
     def look(self, magno):
-        errors = np.array(list(self.env.errors().values()))
-        q = -np.abs(errors[:, None] + ACTIONS[None, :])
-        return Look(q=q, loss={"parvo": 0.0, "magno": 0.0, "parvo_fine": 0.0, "parvo_coarse": 0.0,
-                               "magno_fine": 0.0, "magno_coarse": 0.0})
+        batch = magno.reshape(-1, *magno.shape[-4:])
+        errors = np.stack([self.truth[m.tobytes()] for m in batch])  # (B, 3)
+        q = -np.abs(errors[:, :, None] + ACTIONS[None, None, :])
+        zero = np.zeros(len(batch))
+        loss = {k: zero for k in ("parvo", "magno", "parvo_fine", "parvo_coarse", "magno_fine", "magno_coarse")}
+        return Look(q=q if magno.ndim == 5 else q[0], loss=loss)
 
 
 class Still(Oracle):
@@ -31,8 +44,8 @@ class Still(Oracle):
 
     def look(self, magno):
         look = super().look(magno)
-        look.q = np.zeros((3, 9))
-        look.q[:, 4] = 1.0
+        look.q = np.zeros(look.q.shape)
+        look.q[..., 4] = 1.0
         return look
 
 
@@ -66,3 +79,27 @@ def test_sets_are_json_and_shaped(env):
 def test_evaluation_is_deterministic(env):
     agent = Agent(init_weights(1)[0])
     assert evaluation.test_error(env, agent, n_stimuli=1) == evaluation.test_error(env, agent, n_stimuli=1)
+
+
+def sequential_test_error(env, agent, n_stimuli):
+    """The protocol played one episode at a time, one look per iteration (as before the
+    lockstep evaluation): the reference the batched evaluation must equal."""
+    final = {j: [] for j in ("pan", "tilt", "vergence")}
+    for k in range(n_stimuli):
+        for joint in final:
+            for start in evaluation.TEST_STARTS:
+                env.reset(options={"stimulus": k, "distance": 2.0, f"{joint}_error": start})
+                for _ in range(10):
+                    env.step(agent.look(env.magno()).q.argmax(axis=1))
+                final[joint].append(abs(env.errors()[joint]))
+    return {j: float(np.mean(v)) for j, v in final.items()}
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_lockstep_evaluation_equals_one_episode_at_a_time(env, seed):
+    """Same weights, same test error to 1e-6, with the evaluation's batched looks."""
+    agent = Agent(init_weights(seed)[0])
+    batched = evaluation.test_error(env, agent, n_stimuli=2)
+    sequential = sequential_test_error(env, agent, n_stimuli=2)
+    for joint, value in sequential.items():
+        assert batched[joint] == pytest.approx(value, abs=1e-6)

@@ -17,10 +17,15 @@ def test_replay_keeps_the_last_n_as_uint8_and_samples_uniformly():
     assert sorted(set(buf.rewards[:, 0].astype(int))) == list(range(5, 15))  # oldest 5 episodes gone
     rng = np.random.default_rng(0)
     batch = buf.sample(rng, 200)
-    assert batch["magno"].shape == (200, 2, 12, 32, 32) and batch["actions"].shape == (200, 3)
+    n = len(batch["counts"])  # 200 draws from 100: each distinct transition once, with its count
+    assert batch["counts"].sum() == 200 and n < 100 and batch["counts"].min() >= 1
+    assert batch["magno"].shape == (n, 2, 12, 32, 32) and batch["actions"].shape == (n, 3)
     np.testing.assert_array_equal(batch["magno"][:, 0, 0, 0, 0], batch["actions"][:, 0])  # rows stay together
-    counts = np.bincount(np.concatenate([buf.sample(rng, 200)["rewards"][:, 0].astype(int) for _ in range(100)]),
-                         minlength=15)[5:]
+    draws = []
+    for _ in range(100):
+        b = buf.sample(rng, 200)
+        draws.append(np.repeat(b["rewards"][:, 0].astype(int), b["counts"]))
+    counts = np.bincount(np.concatenate(draws), minlength=15)[5:]
     assert counts.min() > 0.8 * 2000 and counts.max() < 1.2 * 2000  # 10 episodes, 2000 draws each
     with pytest.raises(ValueError):
         ReplayBuffer(5).sample(rng, 1)

@@ -32,6 +32,24 @@ def test_gradients_equal_autograd_on_the_whole_loss():
         (metrics["losses/ae_magno_fine"] + metrics["losses/ae_magno_coarse"]) / 2)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_repeated_draws_sent_once_with_their_counts_give_the_same_update(precision):
+    """A batch of distinct transitions with counts is the batch with each one repeated."""
+    rng = np.random.default_rng(4)
+    net, _ = init_weights(4)
+    distinct = random_batch(rng, n=12)
+    counts = rng.integers(1, 4, size=12)
+    repeated = {k: np.repeat(v, counts, axis=0) for k, v in distinct.items()}
+    g_rep, m_rep = compute_gradients(net, repeated, precision)
+    g_cnt, m_cnt = compute_gradients(net, {**distinct, "counts": counts}, precision)
+    tolerance = 1e-5 if precision == "fp32" else 0.02  # bf16: other roundings of the same sums
+    assert np.linalg.norm(g_cnt - g_rep) <= tolerance * np.linalg.norm(g_rep)
+    for key, value in m_rep.items():
+        assert m_cnt[key] == pytest.approx(value, rel=tolerance)
+    ones, _ = compute_gradients(net, {**distinct, "counts": np.ones(12, int)}, precision)
+    np.testing.assert_array_equal(ones, compute_gradients(net, distinct, precision)[0])
+
+
 def test_bf16_gradients_are_close_to_fp32():
     rng = np.random.default_rng(3)
     net, _ = init_weights(3)
@@ -76,9 +94,10 @@ def test_adam_is_torch_adam_bit_for_bit():
     params = [p for p in net.parameters()]
     n_ae = len(list(net.ae.parameters()))
     reference = torch.optim.Adam([{"params": params[:n_ae], "lr": 5e-4}, {"params": params[n_ae:], "lr": 1e-3}],
-                                 foreach=False, fused=False)
+                                 fused=True)
     for _ in range(5):
         grad = rng.normal(size=net.n_params).astype(np.float32)
+        grad.flags.writeable = False  # as Ray delivers it: only read
         ours.step(flat, grad)
         offset = 0
         for p in params:
