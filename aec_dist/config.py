@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import json
 import math
+import re
 import textwrap
 import tomllib
 import typing
@@ -88,19 +89,27 @@ class Config:
     workers: int = 2
     """Simulator worker actors, 1 CPU each."""
     address: str = ""
-    """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one."""
+    """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one; "local": embedded."""
     max_staleness: int = 8
     """Gradients computed on weights older than this many versions are dropped."""
+    max_gradient: float = 1e6
+    """Pushes with a gradient entry larger than this in magnitude are dropped (real ones stay below ~10)."""
     checkpoint_every: int = 500
     """Write a checkpoint every this many applied updates (and always at exit)."""
     resume: str = ""
-    """Checkpoint file (or run directory) to continue from, with its versions and counters."""
+    """Checkpoint file, run directory or storage URI to continue from, with its versions and counters."""
+    storage: str = ""
+    """Durable copy of the run (path, s3://..., gs://...): checkpoints as written, logs every storage_sync_s."""
+    storage_sync_s: float = 30.0
+    """Seconds between copies of the logs to --storage."""
 
     # --- observability ---
     grpc_address: str = "127.0.0.1:50051"
     """host:port of the gRPC status service."""
     grpc_token: str = ""
-    """Bearer token for control RPCs; empty generates one per run (saved 0600 in the run dir)."""
+    """Bearer token for control RPCs (visible in `ps`: prefer --grpc-token-file or AEC_GRPC_TOKEN); empty: generated."""
+    grpc_token_file: str = ""
+    """File holding the bearer token for control RPCs (else AEC_GRPC_TOKEN, else --grpc-token, else generated)."""
     log_every: int = 10
     """Print progress every this many seconds."""
     tensorboard: bool = True
@@ -111,7 +120,7 @@ class Config:
         positive = ["screen_distance_min", "screen_width_deg", "pan_tilt_range_deg",
                     "vergence_max_deg", "episode_length", "ae_lr", "critic_lr",
                     "buffer_size", "batch_size", "torch_threads", "eval_distance",
-                    "eval_stimuli", "workers", "checkpoint_every", "reward_scale",
+                    "eval_stimuli", "workers", "checkpoint_every", "reward_scale", "max_gradient", "storage_sync_s",
                     "log_every"]
         for name in positive:
             if not getattr(self, name) > 0:
@@ -143,6 +152,10 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def persistable(self) -> dict[str, Any]:
+        """The fields as written to run.json, checkpoints and status replies: without the token."""
+        return {**self.to_dict(), "grpc_token": ""}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> Config:
@@ -203,15 +216,31 @@ def field_docs(cls: type = Config) -> dict[str, str]:
     return docs
 
 
+def field_groups(cls: type = Config) -> dict[str, str]:
+    """Each field's section, from the `# --- section ---` comments above it in the source."""
+    groups, current = {}, "options"
+    for line in inspect.getsource(cls).splitlines():
+        if match := re.match(r"\s*# --- (.+?) ---", line):
+            current = match.group(1)
+        elif match := re.match(r"\s+(\w+): ", line):
+            groups[match.group(1)] = current
+    return groups
+
+
 def build_parser(prog: str, description: str, fields: list[str] | None = None) -> argparse.ArgumentParser:
-    """An argparse parser with one --flag per Config field (or per named field)."""
+    """An argparse parser with one --flag per Config field (or per named field), in
+    argument groups by the dataclass's sections (run, simulator, learning, ...)."""
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="JSON or TOML file of field values; flags given here override it")
-    hints, docs = typing.get_type_hints(Config), field_docs()
+    hints, docs, sections = typing.get_type_hints(Config), field_docs(), field_groups()
+    groups: dict[str, argparse._ArgumentGroup] = {}
     for f in dataclasses.fields(Config):
         if fields is not None and f.name not in fields:
             continue
+        section = sections.get(f.name, "options")
+        if section not in groups:
+            groups[section] = parser.add_argument_group(section)
         flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
         kwargs: dict[str, Any] = dict(dest=f.name, default=argparse.SUPPRESS,
                                       help=f"{docs.get(f.name, '')} (default: {f.default!r})")
@@ -222,7 +251,7 @@ def build_parser(prog: str, description: str, fields: list[str] | None = None) -
         else:
             kwargs["type"] = hint
             kwargs["metavar"] = hint.__name__.upper()
-        parser.add_argument(flag, **kwargs)
+        groups[section].add_argument(flag, **kwargs)
     return parser
 
 

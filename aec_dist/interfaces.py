@@ -43,8 +43,9 @@ class Push:
 class PushReply:
     applied: bool
     reason: str
-    """"applied", or why not: "stale", "nonfinite", "restart" (older incarnation), "budget",
-    "malformed" (not a float32 vector of the network's size)."""
+    """"applied", or why not: "stale", "nonfinite", "too_large" (an entry above
+    --max-gradient), "restart" (older incarnation), "budget", "malformed" (not a float32
+    vector of the network's size)."""
     latest: WeightsTag
     weights_ref: list
     """[ObjectRef of Weights] for `latest`, wrapped in a list so Ray passes the reference."""

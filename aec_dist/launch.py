@@ -13,11 +13,19 @@ aec_dist.config.Config (see --help).
 
 from __future__ import annotations
 
-import json
 import os
+
+# gRPC's C core logs an INFO line whenever Ray forks while a gRPC thread runs ("Other
+# threads are currently calling into gRPC, skipping fork() handlers"): errors only, and
+# no fork handlers (the launcher never uses gRPC in a child). Set before grpc is imported.
+os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
+os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
+
+import fcntl
+import json
 import signal
+import socket
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -25,15 +33,22 @@ from pathlib import Path
 from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.learner import checkpoint
 from aec_dist.learner.update import resolve_precision
+from aec_dist.run_state import CrashLoop, EvalSchedule, RunState, WorkerHealth
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, resolve_token
+from aec_dist.storage import RunStorage, StorageError, is_uri
 
 NAMESPACE = "aec_dist"
 """Ray namespace of every run's named actors (so other drivers and tools can find them)."""
 PLACEMENT_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 20.0
 """After a stop request, workers get this long to finish their episode before being killed."""
+STATUS_TIMEOUT_S = 60.0
+CHECKPOINT_TIMEOUT_S = 120.0
+FINAL_EVAL_TIMEOUT_S = 600.0
+POLL_S = 1.0
+"""How often the launcher refreshes the status (and the gRPC service's view of it)."""
 
 
 class LaunchError(RuntimeError):
@@ -43,8 +58,15 @@ class LaunchError(RuntimeError):
 def check_inputs(config: Config) -> None:
     """Everything that can be checked before touching Ray, so bad input fails fast."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
+    if config.storage:
+        RunStorage(config.storage).check()  # raises StorageError
     own = Path(config.run_dir) / checkpoint.FILE_NAME
-    if config.resume:
+    if is_uri(config.resume):
+        if own.exists():
+            raise LaunchError(f"{config.run_dir} already holds a checkpoint: resuming from {config.resume} would "
+                              f"replace it; choose another --run-dir")
+        RunStorage(config.resume)  # a usable URI (its files are fetched once the run directory is ours)
+    elif config.resume:
         checkpoint.load(config.resume, expected_layout=_layout())  # raises CheckpointError
     elif own.exists():
         raise LaunchError(f"{config.run_dir} already holds a checkpoint of an earlier run: continue it with "
@@ -53,8 +75,9 @@ def check_inputs(config: Config) -> None:
 
 def absolute_paths(config: Config) -> Config:
     """Actors do not run in the launcher's working directory: give them absolute paths."""
-    return config.replace(**{name: os.path.abspath(value) for name in ("run_dir", "resume", "stimuli")
-                             if (value := getattr(config, name))})
+    return config.replace(**{name: os.path.abspath(value) for name in ("run_dir", "resume", "stimuli", "storage",
+                                                                       "grpc_token_file")
+                             if (value := getattr(config, name)) and not is_uri(value)})
 
 
 def _layout():
@@ -71,7 +94,10 @@ def connect(address: str) -> tuple[str, str]:
 
     options = {"namespace": NAMESPACE, "logging_level": "WARNING"}
     try:
-        if address:
+        if address == "local":
+            ctx = ray.init(address="local", **options)
+            how = "started an embedded local Ray (--address local)"
+        elif address:
             ctx, how = ray.init(address=address, **options), f"joined the Ray cluster at {address}"
         else:
             try:
@@ -83,30 +109,26 @@ def connect(address: str) -> tuple[str, str]:
         raise LaunchError(f"Ray refused the connection: {e}") from e
     except ConnectionError as e:
         raise LaunchError(f"cannot reach a Ray cluster at {address!r}: {e}") from e
+    except Exception as e:  # noqa: BLE001 - ray.init raises plain Exceptions (e.g. a node start-up timeout)
+        raise LaunchError(f"Ray did not start: {e}") from e
     return how, getattr(ctx, "dashboard_url", "") or ""
 
 
 class Launcher:
-    """The driver of one run: creates the actors, watches them, stops them."""
+    """The driver of one run: places and creates the actors, polls them (health, the
+    evaluation schedule), answers the control calls, and stops them. Its state is a
+    RunState (one lock, read by the gRPC service's threads)."""
 
     def __init__(self, config: Config, run_id: str | None = None):
         self.config = config
         self.run_id = run_id or uuid.uuid4().hex[:12]
-        self.stop_reason = ""
-        self.run_state = "starting"
-        self.status: dict = {}
-        self.status_time = 0.0
+        self.run = RunState()
+        self.health = WorkerHealth()
+        self.evals: EvalSchedule | None = None
         self.eval_pending = None
-        self.final_test: dict | None = None
-        self._lock = threading.Lock()
         self.server = self.evaluator = self.placement_group = None
         self.workers: list = []
         self.runs: list = []
-        self.losses: dict[int, str] = {}
-        """Why each worker was last lost (kept after Ray reschedules it)."""
-        self.worker_nodes: dict[int, set[str]] = {}
-        """Every node each worker has run on, and those of them seen dead."""
-        self.dead_nodes: dict[int, set[str]] = {}
 
     # --- start ---
     def start(self) -> None:
@@ -128,111 +150,101 @@ class Launcher:
             self.placement_group = None
             raise LaunchError(f"could not place {cfg.workers} workers within {PLACEMENT_TIMEOUT_S:.0f} s: "
                               f"{free:g} of {cpus:g} CPUs are free (other jobs hold the rest)")
-        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
         (Path(cfg.run_dir) / "run.json").write_text(json.dumps(
-            {"run_id": self.run_id, "started": time.time(), "config": cfg.to_dict()}, indent=1) + "\n")
+            {"run_id": self.run_id, "started": time.time(), "config": cfg.persistable()}, indent=1) + "\n")
         node = ray.get_runtime_context().get_node_id()
         self.server = server.create(cfg, self.run_id, cfg.resume, node)
-        self.status = ray.get(self.server.status.remote())
+        status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
+        self.run.set(status=status, status_time=time.time())
         name = server.actor_name(self.run_id)
         self.evaluator = evaluator.create(cfg, name, self.run_id, node)
         self.workers = [worker.create(cfg, i, name, self.placement_group, self.run_id)
                         for i in range(cfg.workers)]
         self.runs = [w.run.remote() for w in self.workers]
-        self.next_eval = self._next_multiple(self.status["counters"]["episodes"])
-
-    def _next_multiple(self, episodes: int) -> int | None:
-        k = self.config.eval_every
-        return (episodes // k + 1) * k if k else None
+        self.evals = EvalSchedule(cfg.eval_every, status["counters"]["episodes"])
 
     # --- watch ---
     def poll(self) -> dict:
-        """Refresh the status (and start an evaluation when one is due). Raises if a
-        worker failed with an error of its own (a crash is restarted by Ray instead)."""
+        """Refresh the status, report worker losses and recoveries, start an evaluation
+        when one is due. Raises a worker's own error, and CrashLoop."""
         import ray
 
-        status = ray.get(self.server.status.remote(), timeout=60)
+        status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
         alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
-        for i, w in status["workers"].items():
-            # Every node a worker ran on is remembered, so a node death is reported even when
-            # Ray has already restarted the worker elsewhere before this poll saw it.
-            seen = self.worker_nodes.setdefault(i, set())
-            if w.get("node"):
-                seen.add(w["node"])
-            if w.get("node") and w["node"] not in alive:  # reported at once, not after the heartbeat timeout
-                w["state"] = "lost"
-            for node in sorted(seen - alive - self.dead_nodes.get(i, set())):
-                self.dead_nodes.setdefault(i, set()).add(node)  # reported once
-                self.losses[i] = f"its node {node[:12]} died at {time.strftime('%H:%M:%S')}"
-                print(f"worker {i} lost: {self.losses[i]}", flush=True)
-            if w["state"] == "lost" and w.get("node") in alive and not self.losses.get(i, "").startswith("no heartbeat"):
-                self.losses[i] = f"no heartbeat for {w['heartbeat_age_s']:.0f} s at {time.strftime('%H:%M:%S')}"
-                print(f"worker {i} lost: {self.losses[i]}", flush=True)
-            if i in self.losses:
-                w["last_loss"] = self.losses[i]
-        with self._lock:
-            self.status, self.status_time = status, time.time()
+        for line in self.health.update(status["workers"], alive):
+            print(line, flush=True)
+        self.run.set(status=status, status_time=time.time())
         done, _ = ray.wait(self.runs, num_returns=len(self.runs), timeout=0)
         for ref in done:
             ray.get(ref)  # re-raises a worker's own exception
         if self.eval_pending is not None and ray.wait([self.eval_pending], timeout=0)[0]:
             ray.get(self.eval_pending)
             self.eval_pending = None
-        episodes = status["counters"]["episodes"]
-        if self.next_eval is not None and episodes >= self.next_eval and self.eval_pending is None \
-                and status["state"] == "running":
+        if status["state"] == "running" and self.evals.due(status["counters"]["episodes"],
+                                                             running=self.eval_pending is not None):
             self.eval_pending = self.evaluator.evaluate.remote()
-            self.next_eval = self._next_multiple(episodes)
         return status
 
     def finished(self) -> bool:
-        return self.status.get("state") == "done"
+        return self.run.status.get("state") == "done"
 
     # --- control (also used by the gRPC service) ---
     def snapshot(self) -> dict:
-        with self._lock:
-            return {**self.status, "run_id": self.run_id, "run_state": self.run_state,
-                    "config": self.config.to_dict(), "status_time": self.status_time,
-                    "stop_reason": self.stop_reason, "final_test": self.final_test}
+        return {**self.run.snapshot(), "run_id": self.run_id, "config": self.config.persistable()}
 
     def curves(self, max_points: int) -> dict:
         import ray
 
         if self.server is None:
             return {"tests": [], "losses": []}
-        return ray.get(self.server.curves.remote(max_points), timeout=60)
+        return ray.get(self.server.curves.remote(max_points), timeout=STATUS_TIMEOUT_S)
 
     def request_checkpoint(self) -> dict:
         import ray
 
         if self.server is None:
             raise RuntimeError("the run has not started yet")
-        return ray.get(self.server.save_checkpoint.remote(), timeout=120)
+        return ray.get(self.server.save_checkpoint.remote(), timeout=CHECKPOINT_TIMEOUT_S)
 
     def request_stop(self, reason: str) -> None:
-        if not self.stop_reason:
-            self.stop_reason = reason
+        self.run.request_stop(reason)
 
     # --- stop ---
     def stop(self, evaluate: bool) -> dict:
-        """Stop the workers, optionally evaluate, write the final checkpoint."""
+        """Stop the workers, write the final checkpoint, then (optionally) the final
+        evaluation, bounded in time: a failed or hung evaluation loses nothing."""
         import ray
 
-        ray.get(self.server.request_stop.remote())
+        ray.get(self.server.request_stop.remote(), timeout=STATUS_TIMEOUT_S)
         ray.wait(self.runs, num_returns=len(self.runs), timeout=STOP_TIMEOUT_S)
+        ckpt = ray.get(self.server.save_checkpoint.remote(), timeout=CHECKPOINT_TIMEOUT_S)
         if self.eval_pending is not None:
-            ray.wait([self.eval_pending], timeout=STOP_TIMEOUT_S if not evaluate else None)
+            ray.wait([self.eval_pending], timeout=STOP_TIMEOUT_S if not evaluate else FINAL_EVAL_TIMEOUT_S)
         if evaluate:
-            self.final_test = ray.get(self.evaluator.evaluate.remote())
-        ckpt = ray.get(self.server.save_checkpoint.remote(), timeout=120)
+            try:
+                self.run.set(final_test=ray.get(self.evaluator.evaluate.remote(), timeout=FINAL_EVAL_TIMEOUT_S))
+            except (ray.exceptions.RayError, TimeoutError) as e:
+                print(f"final evaluation failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                      f"the checkpoint at version {ckpt['version']} is written", file=sys.stderr, flush=True)
         self.poll_quietly()
         return ckpt
+
+    def emergency_checkpoint(self) -> dict | None:
+        """After a failure: the server's checkpoint if it still answers, else None."""
+        import ray
+
+        if self.server is None:
+            return None
+        try:
+            return ray.get(self.server.save_checkpoint.remote(), timeout=CHECKPOINT_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - the run is failing already; say what is left
+            return None
 
     def poll_quietly(self) -> None:
         import ray
 
         try:
-            self.status = ray.get(self.server.status.remote(), timeout=10)
+            self.run.set(status=ray.get(self.server.status.remote(), timeout=10), status_time=time.time())
         except Exception:  # noqa: BLE001 - the run is ending; the last status stands
             pass
 
@@ -253,9 +265,18 @@ class Launcher:
             remove_placement_group(self.placement_group)
 
 
-def progress_line(status: dict, elapsed: float) -> str:
+def eta_text(episodes: int, target: int, start_episodes: int, elapsed: float) -> str:
+    """Time left at this launch's mean rate so far (evaluations included)."""
+    done = episodes - start_episodes
+    if not target or done <= 0 or elapsed <= 0:
+        return "ETA -"
+    return f"ETA {max(0, target - episodes) / (done / elapsed) / 60:.1f} min"
+
+
+def progress_line(status: dict, elapsed: float, start_episodes: int = 0) -> str:
     c, s, t = status["counters"], status["staleness"], status["throughput"]
     target = status["episodes_target"] or "inf"
+    eta = eta_text(c["episodes"], status["episodes_target"], start_episodes, elapsed)
     dropped = sum(v for k, v in c.items() if k.startswith("dropped_"))
     workers = status["workers"]
     running = sum(1 for w in workers.values() if w["state"] == "running")
@@ -264,10 +285,35 @@ def progress_line(status: dict, elapsed: float) -> str:
     test = status.get("tests")
     test_text = ("test@{} ".format(test["step"]) + " ".join(f"{j} {test[f'errors/test_{j}']:.2f}" for j in JOINTS)
                  if test else "test: pending")
-    return (f"[{elapsed / 60:6.1f} min] episodes {c['episodes']}/{target} ({t['episodes_per_s']:.2f}/s)  "
+    return (f"[{elapsed / 60:6.1f} min, {eta}] episodes {c['episodes']}/{target} ({t['episodes_per_s']:.2f}/s)  "
             f"version {status['version']} ({t['updates_per_s']:.2f} updates/s, {dropped} dropped)  "
             f"staleness mean {s['mean']:.2f} max {s['max']}  {test_text}  workers {running}/{len(workers)} running"
             + (": " + ", ".join(lost) if lost else ""))
+
+
+class RunDirLock:
+    """An exclusive lock on <run dir>/.launch.lock for the life of a launch, so that a
+    second launch into a directory in use stops before it touches anything there (its
+    token, logs, checkpoint). The OS drops the lock when the launcher dies, however."""
+
+    def __init__(self, run_dir: str):
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        self.path = Path(run_dir) / ".launch.lock"
+        self._file = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "another process"
+            self._file.close()
+            raise LaunchError(f"{run_dir} is in use by a running launch ({holder}): stop it first, or choose "
+                              f"another --run-dir") from None
+        self._file.truncate(0)
+        self._file.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        self._file.flush()
+
+    def release(self) -> None:
+        self._file.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -275,13 +321,45 @@ def main(argv: list[str] | None = None) -> int:
     config = config_from_args(parser.parse_args(argv), parser)
     try:
         check_inputs(config)  # before absolute_paths, so errors name the paths as the user typed them
-    except (StimulusError, checkpoint.CheckpointError, LaunchError) as e:
+        lock = RunDirLock(config.run_dir)
+    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    config = absolute_paths(config)
+    if is_uri(config.resume):  # the run directory is ours now: fetch the run into it
+        try:
+            fetched = RunStorage(config.resume).download_run(Path(config.run_dir))
+            checkpoint.load(config.run_dir, expected_layout=_layout())
+        except Exception as e:  # noqa: BLE001 - a bad checkpoint, or any of pyarrow's errors
+            print(f"error: cannot resume from {config.resume}: {e}", file=sys.stderr)
+            lock.release()
+            return 2
+        print(f"fetched {', '.join(fetched)} from {config.resume}", flush=True)
+        config = config.replace(resume=config.run_dir)
+    try:
+        return _run(absolute_paths(config))
+    finally:
+        lock.release()
+
+
+def _run(config: Config) -> int:
     launcher = Launcher(config)
+    stop_signals: list[int] = []
+
+    def on_signal(signum, frame):
+        if stop_signals:  # a second signal: no more waiting
+            os._exit(130)
+        stop_signals.append(signum)
+        launcher.request_stop(signal.Signals(signum).name)
+
+    # From the start: a Ctrl-C while Ray starts (seconds) stops the run once it is up.
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     # The status service comes first: a taken port fails the launch before anything starts.
-    token = resolve_token(config.run_dir, config.grpc_token)
+    try:
+        token = resolve_token(config.run_dir, config.grpc_token, config.grpc_token_file)
+    except OSError as e:
+        print(f"error: cannot read --grpc-token-file {config.grpc_token_file}: {e.strerror}", file=sys.stderr)
+        return 2
     grpc_server = StatusServer(launcher, config.grpc_address, token)
     try:
         grpc_server.start()
@@ -302,55 +380,62 @@ def main(argv: list[str] | None = None) -> int:
           f"control token in {Path(config.run_dir) / TOKEN_FILE}", flush=True)
     print(f"Ray dashboard: http://{dashboard} (token auth: log in with the token `ray get-auth-token` prints)"
           if dashboard else "Ray dashboard: not running", flush=True)
-    stop_signals: list[int] = []
-
-    def on_signal(signum, frame):
-        if stop_signals:  # a second signal: no more waiting
-            os._exit(130)
-        stop_signals.append(signum)
-        launcher.request_stop(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     code = 0
     start = time.time()
+    run = launcher.run
     try:
         launcher.start()
-        launcher.run_state = "running"
+        run.set(state="running")
+        status = run.status
         print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}, gradients in "
               f"{resolve_precision(config.precision)} (--precision {config.precision}, as resolved on this CPU)"
-              + (f", resumed from {launcher.status['restored_from']} at version {launcher.status['version']}"
-                 if launcher.status.get("restored_from") else ""), flush=True)
+              + (f", resumed from {status['restored_from']} at version {status['version']}"
+                 if status.get("restored_from") else ""), flush=True)
         last_print = 0.0
-        while not launcher.stop_reason and not launcher.finished():
+        first = status["counters"]["episodes"]
+        while not run.stop_reason and not launcher.finished():
             status = launcher.poll()
             if time.time() - last_print >= config.log_every:
                 last_print = time.time()
-                print(progress_line(status, time.time() - start), flush=True)
-            time.sleep(0.5)
+                print(progress_line(status, time.time() - start, first), flush=True)
+            time.sleep(POLL_S)
         completed = launcher.finished()
-        launcher.run_state = "stopping"
+        run.set(state="stopping")
         ckpt = launcher.stop(evaluate=completed)
-        launcher.run_state = "done" if completed else "stopped"
-        print(progress_line(launcher.status, time.time() - start))
-        if launcher.final_test:
-            t = launcher.final_test
+        run.set(state="done" if completed else "stopped")
+        elapsed = time.time() - start
+        print(progress_line(run.status, elapsed, first))
+        if run.final_test:
+            t = run.final_test
             print("final test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS)
                   + f"  (version {t['version']}, episode {t['episode']})")
         print(f"checkpoint: {ckpt['path']} (version {ckpt['version']})"
-              + (f"; stopped by {launcher.stop_reason}" if launcher.stop_reason else ""), flush=True)
-    except LaunchError as e:
-        print(f"error: {e}", file=sys.stderr)
-        launcher.run_state, code = "failed", 1
-    except ray.exceptions.RayTaskError as e:
-        print(f"error: an actor of the run failed:\n{e}", file=sys.stderr)
-        launcher.run_state, code = "failed", 1
+              + (f"; stopped by {run.stop_reason}" if run.stop_reason else ""), flush=True)
+        played = run.status["counters"]["episodes"] - first
+        print(f"{'done' if completed else 'stopped'}: {played} episodes in {elapsed / 60:.1f} min "
+              f"({played / max(elapsed, 1e-9):.2f} episodes/s, evaluations included). Next: python -m "
+              f"aec_dist.evaluate {config.run_dir} --out {config.run_dir}/report;  tensorboard --logdir "
+              f"{config.run_dir};  continue: python -m aec_dist.launch --resume {config.run_dir} --run-dir "
+              f"{config.run_dir} --episodes N", flush=True)
+        if ckpt.get("error"):
+            print(f"error: the final checkpoint failed ({ckpt['error']}); the one above is the last saved",
+                  file=sys.stderr, flush=True)
+            code = 1
+    except (LaunchError, CrashLoop, ray.exceptions.RayError, TimeoutError) as e:
+        # One path for every way a run can fail: say what happened, keep what can be kept.
+        what = {LaunchError: "", CrashLoop: "the run is failing: "}.get(type(e), "an actor of the run failed: ")
+        print(f"error: {what}{e}", file=sys.stderr, flush=True)
+        run.set(state="failed", error=f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        ckpt = launcher.emergency_checkpoint()
+        print(f"checkpoint: {ckpt['path']} (version {ckpt['version']}): continue with --resume {config.run_dir}"
+              if ckpt and ckpt.get("path") else "checkpoint: none written now (the parameter server did not answer); the last "
+              "periodic one, if any, is in the run directory", file=sys.stderr, flush=True)
+        code = 1
     finally:
         launcher.shutdown()
         grpc_server.stop()
         ray.shutdown()
     return code
-
 
 
 if __name__ == "__main__":

@@ -8,7 +8,10 @@ grouped by prefix (`losses/...`, `errors/...`, `perf/...`).
 from __future__ import annotations
 
 import json
+import os
+import threading
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,26 +24,34 @@ class Logger(Protocol):
 
 
 class JsonlLogger:
+    """Appends one line per record; line-buffered (a crash loses at most the line being
+    written) and locked (the parameter server writes from two threads)."""
+
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("a", buffering=1)  # line-buffered: a crash loses no line
+        self._file = self.path.open("a", buffering=1)
+        self._lock = threading.Lock()
 
     def write(self, values: dict[str, Any], step: int) -> None:
-        self._file.write(json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n")
+        line = json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n"
+        with self._lock:
+            self._file.write(line)
 
     def close(self) -> None:
-        self._file.close()
+        with self._lock:
+            self._file.close()
 
 
 class TensorBoardLogger:
-    """Flushed by the writer's own thread every `flush_secs` (a flush per write cost the
-    parameter server ~1 ms per push), and at close."""
+    """Flushed by the writer's own thread every `flush_secs` (not once per write), and at
+    close. purge_step: a run continued from a checkpoint hides the events of the steps
+    from there on that an earlier incarnation wrote (TensorBoard's own mechanism)."""
 
-    def __init__(self, log_dir: str | Path, flush_secs: float = 10.0):
+    def __init__(self, log_dir: str | Path, flush_secs: float = 10.0, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
-        self._writer = SummaryWriter(str(log_dir), flush_secs=flush_secs)
+        self._writer = SummaryWriter(str(log_dir), flush_secs=flush_secs, purge_step=purge_step)
 
     def write(self, values: dict[str, Any], step: int) -> None:
         for tag, value in values.items():
@@ -111,13 +122,48 @@ def run_logger(run_dir: str | Path, tensorboard: bool = True, name: str = "metri
 
 
 def read_jsonl(path: str | Path) -> Iterator[dict[str, Any]]:
-    """The records of a JSONL log; a torn last line (crash mid-write) is skipped."""
+    """The records of a JSONL log. A torn last line (a crash mid-write) is skipped; a
+    malformed line elsewhere is skipped with a warning naming it (the file is damaged)."""
     with Path(path).open() as f:
-        for line in f:
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(record, dict):
-                yield record
+        lines = f.readlines()
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            if number < len(lines) or line.endswith("\n"):
+                warnings.warn(f"{path}:{number}: not a JSON record, skipped", stacklevel=2)
+            continue
+        if isinstance(record, dict):
+            yield record
 
+
+def truncate_jsonl(path: str | Path, last_step: int) -> int:
+    """Keep the records up to `last_step` in the log (a run going back to a checkpoint
+    rolls back the steps after it, so no step is ever in the log twice); the others move
+    to <name>.rolled_back.jsonl, nothing is deleted. Rewritten atomically. Returns how
+    many records moved."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    lines = path.read_text().splitlines(keepends=True)
+    kept, moved = [], []
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            record = None  # a torn line: its record was never complete
+        line = line if line.endswith("\n") else line + "\n"
+        (kept if isinstance(record, dict) and record.get("step", 0) <= last_step else moved).append(line)
+    if not moved:
+        return 0
+    with path.with_name(f"{path.stem}.rolled_back.jsonl").open("a") as f:
+        f.writelines(moved)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w") as f:
+        f.writelines(kept)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return len(moved)

@@ -50,9 +50,15 @@ class RunControl(Protocol):
     def request_stop(self, reason: str) -> None: ...
 
 
-def resolve_token(run_dir: str, given: str) -> str:
-    """The user's token, or a new one; written to <run dir>/grpc_token with mode 0600."""
-    token = given or secrets.token_urlsafe(32)
+TOKEN_ENV = "AEC_GRPC_TOKEN"
+
+
+def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
+    """The control token: from --grpc-token-file, else the AEC_GRPC_TOKEN environment
+    variable, else --grpc-token, else a new one. Written to <run dir>/grpc_token with mode
+    0600 (where a user or script reads it); never into run.json, checkpoints or logs."""
+    token = (Path(token_file).read_text().strip() if token_file else "") or os.environ.get(TOKEN_ENV, "") \
+        or given or secrets.token_urlsafe(32)
     path = Path(run_dir) / TOKEN_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -65,7 +71,8 @@ def resolve_token(run_dir: str, given: str) -> str:
 def to_proto(snap: dict[str, Any]) -> pb.Status:
     """The launcher's snapshot (the parameter server's status plus the run's state)."""
     msg = pb.Status(run_id=snap.get("run_id", ""), state=snap.get("run_state", "starting"),
-                    updated_at=snap.get("status_time", 0.0), stop_reason=snap.get("stop_reason", ""))
+                    updated_at=snap.get("status_time", 0.0), stop_reason=snap.get("stop_reason", ""),
+                    error=snap.get("error", ""))
     # Reads are open: the control token never appears in them.
     msg.config.update({k: ("<set>" if k == "grpc_token" and v else str(v)) for k, v in snap.get("config", {}).items()})
     if "counters" not in snap:
@@ -76,7 +83,7 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.updates_dropped.update({k[len("dropped_"):]: v for k, v in c.items() if k.startswith("dropped_")})
     msg.episodes, msg.episodes_target = c["episodes"], snap["episodes_target"]
     msg.server_incarnation, msg.server_restarts = snap["incarnation"], c.get("restarts", 0)
-    msg.server_node_id = snap.get("node", "")
+    msg.server_node_id, msg.server_pid = snap.get("node", ""), snap.get("pid", 0)
     for index, w in sorted(snap["workers"].items()):
         msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
                         episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),
@@ -89,9 +96,12 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
         msg.latest_test.CopyFrom(_test(snap["tests"]))
     s = snap["staleness"]
     msg.staleness.mean, msg.staleness.max, msg.staleness.bound = s["mean"], s["max"], s["bound"]
-    msg.staleness.histogram.update({int(k): int(v) for k, v in s["histogram"].items()})
+    msg.staleness.histogram.update({int(k): int(v) for k, v in s["histogram"].items()})  # deprecated field
+    msg.staleness.buckets.extend(pb.StalenessBucket(staleness=int(k), count=int(v))
+                                 for k, v in sorted(s["histogram"].items(), key=lambda kv: int(kv[0])))
     ck = snap["checkpoint"]
     msg.last_checkpoint.path, msg.last_checkpoint.version, msg.last_checkpoint.time = ck["path"], ck["version"], ck["time"]
+    msg.last_checkpoint.error = ck.get("error", "")
     return msg
 
 
@@ -155,6 +165,9 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
             info = await asyncio.get_running_loop().run_in_executor(None, self.run.request_checkpoint)
         except Exception as e:  # noqa: BLE001 - reported to the caller, the run goes on
             await context.abort(grpc.StatusCode.UNAVAILABLE, f"checkpoint failed: {e}")
+        if info.get("error"):
+            await context.abort(grpc.StatusCode.UNAVAILABLE, f"checkpoint failed: {info['error']} (the last one "
+                                f"written: {info['path'] or 'none'}, version {info['version']})")
         return pb.CheckpointInfo(path=info["path"], version=info["version"], time=info["time"])
 
     async def StopRun(self, request, context):

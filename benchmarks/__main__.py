@@ -2,7 +2,7 @@
 
     python -m benchmarks [--seconds S]
 
-Writes benchmarks/results/{learner,sim,distributed,summary}.json (with the machine: CPU
+Writes benchmarks/results/{learner,sim,cycle,distributed,summary}.json (with the machine: CPU
 model, cores, torch and ray versions). Takes ~10 minutes on 2 cores; run nothing else
 meanwhile (the numbers would be meaningless).
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from benchmarks import distributed, learner, sim
+from benchmarks import cycle, distributed, learner, sim
 from benchmarks.common import machine, write_result
 
 
@@ -44,7 +44,12 @@ def main() -> None:
     rows.append(("(b) simulator step", f"{b['step_ms_incl_reset']:.2f} ms ({b['steps_per_s']:.0f} steps/s)",
                  f"bare two-eye render {b['bare_two_eye_render_ms']:.2f} ms", f"{b['ratio_step_vs_bare_render']:.2f}"))
 
-    print("(c-e) distributed ...", flush=True)
+    print("(f) worker cycle ...", flush=True)
+    f = cycle.run()
+    write_result("cycle", f)
+    cycle_rows = cycle.rows(f)
+
+    print("(c-e, g) distributed ...", flush=True)
     c = distributed.run(args.seconds)
     write_result("distributed", c)
     base = c["single_process_episodes_per_s"]
@@ -53,13 +58,22 @@ def main() -> None:
         rows.append((f"(c) launch, {w} worker(s)", f"{run['episodes_per_s']:.2f} episodes/s, staleness "
                      f"{run['staleness_mean']:.1f}/{run['staleness_max']}", f"single process {base:.2f} episodes/s",
                      f"{c[key]:.2f}"))
+    per_episode_limit = sum(v for k, v in f["per_episode"].items() if k.endswith("_limit_s"))
+    limit = (m["cores"] or 1) / per_episode_limit
+    run = c["launch"]["2"]
+    rows.append(("(c) launch, 2 workers, against the limit", f"{run['episodes_per_s']:.2f} episodes/s",
+                 f"{m['cores']} cores at the cycle's limits: {limit:.1f}/s", f"{run['episodes_per_s'] / limit:.2f}"))
     s = c["server"]
     rows.append(("(d) parameter server",
                  f"{s['applied_per_s']:.0f} gradients/s, publish {s['publish_and_fetch_latency_ms_median']:.1f} ms",
                  f"2 workers produce {c['workers_push_per_s']:.2f}/s", f"{c['server_headroom']:.0f}"))
+    e = c["launch"]["2+eval"]
+    rows.append(("(g) evaluator, share of the machine", f"{e['eval_cpu_s_each']:.1f} CPU s per evaluation",
+                 "2 cores, one evaluation per 500 episodes", f"{c['eval_share_of_machine_at_default_cadence']:.2f}"))
     rows.append(("(e) bytes per update", f"in {s['push_bytes'] / 1e6:.2f} MB, out {s['weights_bytes'] / 1e6:.2f} MB",
                  "gradient alone", f"{s['push_bytes'] / s['gradient_bytes']:.2f}"))
 
+    rows.extend(cycle_rows)
     widths = [max(len(r[i]) for r in rows + [("figure", "value", "baseline", "ratio")]) for i in range(4)]
     line = "  ".join(f"{{:<{w}}}" for w in widths)
     print()

@@ -29,6 +29,8 @@ from aec_dist.config import Config
 from benchmarks.common import write_result
 
 WARMUP_S = 25.0
+EVAL_EVERY = 200
+"""Evaluations in the measuring launch: often enough for a few in the window."""
 
 
 def single_process_rate(seconds: float, threads: int = 2) -> float:
@@ -48,33 +50,64 @@ def single_process_rate(seconds: float, threads: int = 2) -> float:
         trainer.close()
 
 
-def launch_rate(workers: int, seconds: float) -> dict:
-    """Run a real launch, stop it with SIGINT, read the rate off its log's steady window."""
+def process_cpu_s() -> dict[str, float]:
+    """CPU seconds so far of this machine's processes, summed by Ray actor class (from
+    /proc: ray::SimulatorWorker, ray::Evaluator, ray::ParameterServer, ...) or command."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = (Path("/proc") / pid / "cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
+            fields = (Path("/proc") / pid / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        name = cmd.split(".")[0] if cmd.startswith("ray::") else Path(cmd).name or "?"
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def launch_rate(workers: int, seconds: float, eval_every: int = 0) -> dict:
+    """Run a real launch, stop it with SIGINT, read the rate off its log's steady window;
+    with eval_every, also the CPU seconds of each of its evaluations (/proc)."""
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "aec_dist.launch", "--workers", str(workers), "--episodes", "0",
-             "--eval-every", "0", "--no-tensorboard", "--log-every", "1000", "--run-dir", str(run),
+            [sys.executable, "-m", "aec_dist.launch", "--address", "local", "--workers", str(workers), "--episodes", "0",
+             "--eval-every", str(eval_every), "--no-tensorboard", "--log-every", "1000", "--run-dir", str(run),
              "--grpc-address", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         log = run / "metrics.jsonl"
         deadline = time.time() + 180
         while not log.is_file() and time.time() < deadline and proc.poll() is None:
             time.sleep(0.5)
-        time.sleep(WARMUP_S + seconds)
+        time.sleep(WARMUP_S)
+        cpu_start = process_cpu_s()
+        time.sleep(seconds)
+        cpu_end = process_cpu_s()
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
         if proc.returncode != 0:
             raise RuntimeError(f"launch failed:\n{out}")
-        records = [json.loads(line) for line in log.open() if '"applied": true' in line]
+        lines = [json.loads(line) for line in log.open()]
+    records = [r for r in lines if r.get("applied")]
     t0 = records[0]["time"] + WARMUP_S
     window = [r for r in records if t0 <= r["time"] <= t0 + seconds]
     span = window[-1]["time"] - window[0]["time"]
     per_worker = {w: sum(1 for r in window if r["worker"] == w) / span for w in range(workers)}
     staleness = [r["perf/staleness"] for r in window]
-    return {"episodes_per_s": (len(window) - 1) / span, "per_worker_pushes_per_s": per_worker,
-            "staleness_mean": float(np.mean(staleness)), "staleness_max": int(max(staleness)),
-            "gradient_s_mean": float(np.mean([r["perf/gradient_s"] for r in window])),
-            "episode_s_mean": float(np.mean([r["perf/episode_s"] for r in window]))}
+    cpu = {k: v - cpu_start.get(k, 0.0) for k, v in cpu_end.items() if v - cpu_start.get(k, 0.0) > 0.05}
+    out = {"episodes_per_s": (len(window) - 1) / span, "per_worker_pushes_per_s": per_worker,
+           "staleness_mean": float(np.mean(staleness)), "staleness_max": int(max(staleness)),
+           "cpu_s_by_process": cpu, "window_s": seconds,
+           **{f"{k}_mean": float(np.mean([r[f"perf/{k}"] for r in window if f"perf/{k}" in r]))
+              for k in ("gradient_s", "episode_s", "sim_s", "act_s", "fetch_s", "reply_wait_s", "cycle_cpu_s")}}
+    if eval_every:
+        evals = [r for r in lines if "errors/test_pan" in r and t0 <= r["time"] <= t0 + seconds]
+        out["evaluations_in_window"] = len(evals)
+        out["eval_cpu_s_each"] = cpu.get("ray::Evaluator", 0.0) / max(1, len(evals))
+        out["eval_wall_s_each"] = float(np.mean([r["perf/eval_s"] for r in evals])) if evals else 0.0
+    return out
 
 
 def server_capacity(pushes: int = 200) -> dict:
@@ -120,6 +153,11 @@ def server_capacity(pushes: int = 200) -> dict:
 def run(seconds: float = 60.0) -> dict:
     single = single_process_rate(seconds)
     launches = {w: launch_rate(w, seconds) for w in (1, 2)}
+    launches["2+eval"] = launch_rate(2, seconds, eval_every=EVAL_EVERY)
+    with_eval = launches["2+eval"]
+    # at the default cadence: one evaluation per Config().eval_every episodes
+    evals_per_s = with_eval["episodes_per_s"] / Config().eval_every
+    eval_share = with_eval["eval_cpu_s_each"] * evals_per_s / (os.cpu_count() or 1)
     server = server_capacity()
     produced = sum(launches[2]["per_worker_pushes_per_s"].values())
     per_worker = produced / 2
@@ -128,6 +166,7 @@ def run(seconds: float = 60.0) -> dict:
         "launch": {str(w): v for w, v in launches.items()},
         "speedup_1_worker": launches[1]["episodes_per_s"] / single,
         "speedup_2_workers": launches[2]["episodes_per_s"] / single,
+        "eval_share_of_machine_at_default_cadence": eval_share,
         "server": server, "workers_push_per_s": produced,
         "server_headroom": server["applied_per_s"] / produced,
         "workers_one_server_can_feed": server["applied_per_s"] / per_worker,

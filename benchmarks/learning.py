@@ -2,7 +2,7 @@
 SPEC §9 test error over episodes, and when each joint gets (and stays) below 1.
 
     python -m benchmarks.learning --reward new --seed 1 --episodes 10000 --torch-threads 2
-    python -m benchmarks.learning --compare benchmarks/results/learning/*.json
+    python -m benchmarks.learning --compare benchmarks/results/learning/*.json [--out NAME.png]
     python -m benchmarks.learning --from-log runs/bench-single-old-s1   # a run stopped early
 
 Writes benchmarks/results/learning/<tag>-<reward>-s<seed>.json (the curves, downsampled
@@ -112,7 +112,7 @@ def print_table(results: list[dict]) -> None:
               f"{'':14s}{b['pan']!s:>6s} {b['tilt']!s:>6s} {b['vergence']!s:>6s} {r['all_joints_first_staying_below_1']!s:>6s}")
 
 
-def compare(paths: list[str]) -> None:
+def compare(paths: list[str], out_name: str = "comparison.png") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,6 +123,8 @@ def compare(paths: list[str]) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=True)
     for r in results:
         c, label = r["test_curve"], f"{r['config']['reward']} s{r['config']['seed']} {r['config']['precision']}"
+        if "run_dir" in r:  # a distributed run: name it by its run directory
+            label = f"{Path(r['run_dir']).name}: {label}"
         for ax, j in zip(axes, JOINTS):
             ax.plot(c["episode"], c[j], label=label)
     for ax, j in zip(axes, JOINTS):
@@ -133,7 +135,7 @@ def compare(paths: list[str]) -> None:
         ax.set_yscale("log")
     axes[0].legend()
     fig.tight_layout()
-    out = OUT / "comparison.png"
+    out = OUT / out_name
     fig.savefig(out, dpi=90)
     print("wrote", out)
 
@@ -168,7 +170,12 @@ def from_log(run_dir: Path, tag: str) -> None:
 def main() -> None:
     argv = sys.argv[1:]
     if argv and argv[0] == "--compare":
-        compare(argv[1:])
+        paths = argv[1:]
+        out = "comparison.png"
+        if "--out" in paths:
+            i = paths.index("--out")
+            out, paths = paths[i + 1], paths[:i] + paths[i + 2:]
+        compare(paths, out)
     elif argv and argv[0] == "--from-log":
         from_log(Path(argv[1]), argv[2] if len(argv) > 2 else "single")
     else:

@@ -48,7 +48,7 @@ def main() -> None:
         "staleness": {"mean": float(staleness.mean()), "max": int(staleness.max()),
                       "histogram": {int(k): int(v) for k, v in zip(*np.unique(staleness, return_counts=True))}},
         "dropped": {r: sum(1 for x in records if x.get("reason") == r) for r in
-                    ("stale", "nonfinite", "restart", "budget", "malformed")},
+                    ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")},
         "all_joints_below_1_at_wall_s": wall.get(below) if below is not None else None,
         "first_staying_below_1_wall_s": {j: (wall.get(e) if e is not None else None)
                                          for j, e in summary["first_staying_below_1"].items()},

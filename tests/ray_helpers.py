@@ -6,12 +6,17 @@ import contextlib
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+EMBEDDED = ["--address", "local"]
+"""A launch's own embedded Ray, whatever else runs on this machine (the session's bystander
+cluster included: with no --address, a launch joins a running cluster)."""
 
 
 def tiny() -> list[str]:
@@ -50,24 +55,92 @@ def short_temp_dir(prefix: str) -> Path:
 
 
 class Cluster:
-    """A head node started with `ray start`, stopped with `ray stop` (its own temp dir and ports)."""
+    """A head node started with `ray start` with its own temp dir and ports, stopped by
+    ending its own processes."""
 
     def __init__(self, num_cpus: int = 2, dashboard: bool = False):
         ensure_ray_token()
         self.tmp = tmp = short_temp_dir("aec_ray_")
         self.port = free_port()
         self.dashboard_port = free_port()
+        # Every port its own: two clusters on one machine would otherwise share Ray's fixed
+        # defaults (the dashboard agent's 52365, the client server's 10001) and one would lose.
         out = ray_cli("start", "--head", f"--num-cpus={num_cpus}", f"--port={self.port}",
                       f"--dashboard-port={self.dashboard_port}", f"--temp-dir={tmp}",
                       f"--include-dashboard={'true' if dashboard else 'false'}", "--disable-usage-stats",
-                      f"--metrics-export-port={free_port()}")
+                      f"--metrics-export-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}",
+                      f"--ray-client-server-port={free_port()}")
         if out.returncode != 0:
             raise RuntimeError(f"ray start failed:\n{out.stdout}\n{out.stderr}")
         self.address = re.search(r"ray start --address='([^']+)'", out.stdout + out.stderr).group(1)
 
     def stop(self) -> None:
-        ray_cli("stop", "--force")
+        """Stop this cluster's processes only (`ray stop` would end every Ray on the machine,
+        a user's run included)."""
+        stop_node(self.tmp)
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, command line), from /proc."""
+    out = {}
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                ppid = int((Path("/proc") / pid / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            out[int(pid)] = (ppid, cmd)
+    return out
+
+
+def descendants(pid: int) -> dict[int, str]:
+    """The processes below `pid` (an embedded Ray's are below its launcher): pid -> command line."""
+    procs = _processes()
+    found = {pid}
+    grew = True
+    while grew:
+        children = {p for p, (ppid, _) in procs.items() if ppid in found} - found
+        found |= children
+        grew = bool(children)
+    return {p: procs[p][1] for p in found - {pid} if p in procs}
+
+
+def node_processes(temp_dir: Path) -> set[int]:
+    """The processes of the Ray node started with --temp-dir=temp_dir: those whose command
+    line names it (raylet, GCS, dashboard, log monitor...) and all their descendants (the
+    worker processes, renamed ray::<Actor> by Ray)."""
+    procs = _processes()
+    found = {pid for pid, (_, cmd) in procs.items() if str(temp_dir) in cmd and pid != os.getpid()}
+    grew = True
+    while grew:
+        children = {pid for pid, (ppid, _) in procs.items() if ppid in found} - found
+        found |= children
+        grew = bool(children)
+    return found
+
+
+def stop_node(temp_dir: Path, grace_s: float = 10.0, sig: int = signal.SIGTERM) -> None:
+    """End one Ray node's processes: `sig`, then SIGKILL whatever is left after grace_s."""
+    for attempt in (sig, signal.SIGKILL):
+        pids = node_processes(temp_dir)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, attempt)
+        deadline = time.time() + grace_s
+        while pids and time.time() < deadline:
+            pids = {p for p in pids if Path(f"/proc/{p}").exists() and not _zombie(p)}
+            time.sleep(0.2)
+        if not pids:
+            return
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager
@@ -84,15 +157,21 @@ def attached_cluster(**kwargs):
         c.stop()
 
 
-def launch(args: list[str], cwd: Path, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
-    """Run `python -m aec_dist.launch` (the real entry point) to completion."""
-    return subprocess.run([sys.executable, "-m", "aec_dist.launch", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout, **kwargs)
+def _own_ray(args: list[str], embedded: bool) -> list[str]:
+    return [*EMBEDDED, *args] if embedded and "--address" not in args else args
 
 
-def start_launch(args: list[str], cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "aec_dist.launch", *args], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+def launch(args: list[str], cwd: Path, timeout: float = 300, embedded: bool = True, **kwargs
+           ) -> subprocess.CompletedProcess:
+    """Run `python -m aec_dist.launch` (the real entry point) to completion; without an
+    --address in args, on its own embedded Ray (embedded=False: as a user would type it)."""
+    return subprocess.run([sys.executable, "-m", "aec_dist.launch", *_own_ray(args, embedded)], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def start_launch(args: list[str], cwd: Path, embedded: bool = True) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "aec_dist.launch", *_own_ray(args, embedded)], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def wait_for(predicate, timeout: float, interval: float = 0.5, what: str = "condition"):

@@ -62,3 +62,30 @@ def test_bad_flags_exit_with_a_clear_message(capsys):
     with pytest.raises(SystemExit):
         parse(["--config", "/does/not/exist.json"])
     assert "cannot read config file" in capsys.readouterr().err
+
+
+def test_help_is_grouped_by_the_dataclass_sections():
+    from aec_dist.config import field_groups
+
+    groups = field_groups()
+    assert groups["seed"] == "run" and groups["reward"].startswith("learning") and groups["workers"].startswith(
+        "distributed") and groups["grpc_address"] == "observability"
+    assert set(groups) == {f.name for f in dataclasses.fields(Config)}  # every field in a section
+    text = build_parser("t", "test").format_help()
+    sections = [line[:-1] for line in text.splitlines() if line.endswith(":") and not line.startswith(" ")]
+    assert sections[:7] == ["options", "run", "simulator (SPEC §2-§4)", "learning (SPEC §6-§7)",
+                            "evaluation (SPEC §9)", "distributed (SPEC §8)", "observability"], sections
+    assert text.index("\n  --workers") > text.index("distributed (SPEC §8):") > text.index("\n  --reward")
+
+
+@pytest.mark.parametrize("script,words", [("aec-launch", ["distributed (SPEC §8):", "--workers"]),
+                                          ("aec-status", ["--address"]), ("aec-evaluate", ["--out"])])
+def test_console_scripts_run_the_entry_points(script, words):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = Path(sys.executable).parent / script
+    assert path.is_file(), f"{script} is not installed beside {sys.executable} (pip install -e .)"
+    out = subprocess.run([str(path), "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and all(w in out.stdout for w in words), out.stdout + out.stderr

@@ -4,7 +4,7 @@ import json
 import re
 import shlex
 import signal
-import subprocess
+import time
 from pathlib import Path
 
 import grpc
@@ -14,7 +14,7 @@ import yaml
 from aec_dist.config import build_parser, config_from_args
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import Cluster, free_port, ray_cli, short_temp_dir, start_launch, tiny, wait_for
+from tests.ray_helpers import Cluster, free_port, ray_cli, short_temp_dir, start_launch, stop_node, tiny, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -66,12 +66,20 @@ def test_kuberay_manifests_name_the_image_and_entrypoint():
                for g in job["spec"]["rayClusterSpec"]["workerGroupSpecs"]
                for c in g["template"]["spec"]["containers"])
     assert config.workers <= cpus and config.grpc_address.startswith("0.0.0.0:")
+    # the run directory lives on the claimed volume, not on the head pod's own disk
+    head = job["spec"]["rayClusterSpec"]["headGroupSpec"]["template"]["spec"]
+    mount = next(m for m in head["containers"][0]["volumeMounts"] if config.run_dir.startswith(m["mountPath"] + "/"))
+    volume = next(v for v in head["volumes"] if v["name"] == mount["name"])
+    claim = yaml.safe_load((DEPLOY / "kuberay" / "runs-pvc.yaml").read_text())
+    assert claim["kind"] == "PersistentVolumeClaim"
+    assert volume["persistentVolumeClaim"]["claimName"] == claim["metadata"]["name"]
 
 
 def test_readme_commands_are_the_real_ones():
     text = (DEPLOY / "README.md").read_text()
     for command in ("ray up deploy/cluster.yaml", "ray job submit", "kubectl apply -f deploy/kuberay/raycluster.yaml",
-                    "kubectl apply -f deploy/kuberay/rayjob.yaml", "ray get-auth-token", "docker build -f deploy/Dockerfile"):
+                    "kubectl apply -f deploy/kuberay/rayjob.yaml", "kubectl apply -f deploy/kuberay/runs-pvc.yaml",
+                    "ray get-auth-token", "docker build -f deploy/Dockerfile"):
         assert command in text, command
     for line in text.splitlines():
         if line.startswith("    ") and "-- python -m aec_dist.launch" in line:  # the code lines
@@ -88,9 +96,16 @@ def cluster():
 def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
     api = f"http://127.0.0.1:{cluster.dashboard_port}"
     run_dir = tmp_path / "run"
-    out = ray_cli("job", "submit", "--address", api, "--working-dir", str(ROOT), "--submission-id", "aec-test",
-                  "--no-wait", "--", "python", "-m", "aec_dist.launch", "--workers", "2", "--episodes", "8",
-                  "--eval-every", "0", "--run-dir", str(run_dir), *tiny(), timeout=120)
+    def submit():
+        return ray_cli("job", "submit", "--address", api, "--working-dir", str(ROOT), "--submission-id", "aec-test",
+                       "--no-wait", "--", "python", "-m", "aec_dist.launch", "--workers", "2", "--episodes", "8",
+                       "--eval-every", "0", "--run-dir", str(run_dir), *tiny(), timeout=120)
+
+    # A fresh head's job agent registers a few seconds after `ray start` returns; until then
+    # the jobs API says "No available agent to submit job, please try again later".
+    deadline = time.time() + 90
+    while (out := submit()).returncode != 0 and "No available agent" in out.stderr and time.time() < deadline:
+        time.sleep(3)
     assert out.returncode == 0, out.stdout + out.stderr
     def job_status() -> str:
         out = ray_cli("job", "status", "--address", api, "aec-test")
@@ -111,7 +126,8 @@ def test_two_nodes_then_one(cluster, tmp_path):
     # Its own IP (a loopback alias), so that drivers on this machine attach to the head's
     # raylet, as they would on a real second machine.
     out = ray_cli("start", f"--address={cluster.address}", "--num-cpus=1", f"--temp-dir={node2_dir}",
-                  "--node-ip-address=127.0.0.2", "--disable-usage-stats")
+                  "--node-ip-address=127.0.0.2", "--disable-usage-stats", f"--dashboard-agent-listen-port={free_port()}",
+                  f"--metrics-export-port={free_port()}")
     assert out.returncode == 0, out.stdout + out.stderr
     grpc_address = f"127.0.0.1:{free_port()}"
     flags = [f for f in tiny() if not f.startswith("127.0.0.1:") and f != "--grpc-address"]
@@ -141,7 +157,7 @@ def test_two_nodes_then_one(cluster, tmp_path):
         node2 = next(n["node_id"] for n in listed_nodes if n["node_ip"] == "127.0.0.2")  # by its address
         victim = next(w.index for w in s.workers if w.node_id == node2)
         assert s.server_node_id != node2  # the server stays with the launcher, on the head
-        subprocess.run(["pkill", "-9", "-f", str(node2_dir)], check=False)  # the second node dies
+        stop_node(node2_dir, sig=signal.SIGKILL)  # the second node dies
         def worker(st):
             return next((w for w in st.workers if w.index == victim), None) if st else None
 

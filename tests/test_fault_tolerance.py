@@ -74,7 +74,8 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
     assert after["restored_from"].endswith("checkpoint.pt")
     carried_on = wait_for(lambda: (st := status(run))["counters"]["episodes"] >= after["counters"]["episodes"] + 5
                           and st, 120, what="the workers to carry on")
-    assert carried_on["counters"]["dropped_restart"] >= 0 and run["proc"].poll() is None
+    # Every worker had an episode in flight on the old incarnation's weights: dropped, not applied.
+    assert carried_on["counters"]["dropped_restart"] >= 1 and run["proc"].poll() is None
     assert set(carried_on["workers"]) == {0, 1}  # both workers pushed to the new incarnation
     # Ray's restart record counts the server's restart; the workers told it theirs.
     assert carried_on["workers"][0]["restarts"] == 1 and carried_on["workers"][1]["restarts"] == 0

@@ -1,6 +1,7 @@
 """`python -m aec_dist.launch` end to end on an embedded local Ray (no cluster running)."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -19,6 +20,12 @@ def test_embedded_run_to_completion(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "started an embedded local Ray" in out.stdout
     assert "final test error: pan" in out.stdout
+    # quiet: nothing from gRPC's C core, no deprecation warnings; progress with elapsed time and ETA
+    combined = out.stdout + out.stderr
+    assert "fork_posix" not in combined and "Warning" not in combined, combined
+    progress = [line for line in out.stdout.splitlines() if "] episodes " in line]
+    assert progress and all(re.match(r"\[ *\d+\.\d min, ETA (\d+\.\d min|-)\] episodes", p) for p in progress)
+    assert re.search(r"^done: 24 episodes in \d+\.\d min .* Next: python -m aec_dist.evaluate ", out.stdout, re.M)
     ckpt = checkpoint.load(tmp_path / "run")
     assert ckpt.version == 24 and ckpt.counters["episodes"] == 24 and ckpt.counters["updates_applied"] == 24
     records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
@@ -27,7 +34,7 @@ def test_embedded_run_to_completion(tmp_path):
     assert all(0 <= r["perf/staleness"] <= Config().max_staleness for r in applied)
     assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
     tests = [r for r in records if "errors/test_vergence" in r]
-    assert [r["step"] >= 12 for r in tests] and tests[-1]["eval/version"] == 24  # periodic + final
+    assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["config"]["workers"] == 2
     # TensorBoard: a view of the same numbers, tags grouped by prefix
@@ -38,6 +45,19 @@ def test_embedded_run_to_completion(tmp_path):
     tags = set(events.Tags()["scalars"])
     assert {"losses/ae_parvo", "errors/train_pan", "errors/test_vergence", "perf/staleness"} <= tags
     assert {t.split("/")[0] for t in tags} <= {"losses", "errors", "rewards", "perf", "eval"}
+
+
+def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(tmp_path, bystander_cluster):
+    """As a user types it (no --address): the session's bystander cluster (0 CPUs) is joined,
+    and the launch says it cannot place its workers there; with none running, it starts
+    an embedded Ray."""
+    out = launch(["--workers", "1", "--episodes", "2", "--eval-every", "0", "--run-dir", "run", *tiny()],
+                 cwd=tmp_path, embedded=False, timeout=180)
+    if bystander_cluster is None:
+        assert out.returncode == 0 and "started an embedded local Ray (no cluster was running)" in out.stdout, out
+    else:
+        assert out.returncode == 1 and "joined the running Ray cluster; 0 CPUs" in out.stdout, out.stdout
+        assert "cannot place 1 workers: the cluster has 0 CPUs" in out.stderr, out.stderr
 
 
 def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path):
@@ -60,12 +80,14 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
 @pytest.mark.parametrize("flags,code,message", [
     (["--workers", "3"], 1, "cannot place 3 workers: the cluster has 2 CPUs"),
     (["--resume", "nowhere/checkpoint.pt"], 2, "no checkpoint at nowhere/checkpoint.pt"),
+    (["--resume", "truncated.pt"], 2, "truncated.pt is not a readable checkpoint (corrupt or truncated)"),
     (["--stimuli", "empty"], 2, "holds no images"),
     (["--workers", "0"], 2, "workers must be > 0"),
     (["--reward", "newest"], 2, "invalid choice"),
 ])
 def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):
     (tmp_path / "empty").mkdir()
+    (tmp_path / "truncated.pt").write_bytes(b"PK\x03\x04" + bytes(100))  # the start of a zip, cut short
     out = launch([*flags, "--episodes", "4", "--run-dir", "run", *tiny()], cwd=tmp_path, timeout=120)
     assert out.returncode == code, out.stdout + out.stderr
     assert message in out.stderr

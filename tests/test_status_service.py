@@ -3,6 +3,7 @@ loopback, during a short real training run on a `ray start` cluster."""
 
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import grpc
 import pytest
@@ -216,6 +218,20 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
     text = wait_for(scraped, 120, interval=2, what="application metrics on the node's endpoint")
     assert f'run="{run_id}"' in text and 'worker="0"' in text and 'loss="ae_parvo"' in text
     assert 'joint="vergence"' in text
+
+
+def test_staleness_buckets_read_by_a_client_that_is_not_python(run):
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("Node.js is not installed: the non-Python client cannot run")
+    status = wait_for(lambda: (st := run["stub"].GetStatus(pb.GetStatusRequest())).staleness.buckets and st, 60,
+                      what="applied gradients")
+    out = subprocess.run([node, str(Path(__file__).parent / "clients" / "staleness_buckets.js")],
+                         input=status.SerializeToString(), capture_output=True, check=True)
+    buckets = json.loads(out.stdout)
+    assert buckets == [{"staleness": b.staleness, "count": b.count} for b in status.staleness.buckets]
+    assert {b["staleness"]: b["count"] for b in buckets} == dict(status.staleness.histogram)  # same numbers
+    assert [b["staleness"] for b in buckets] == sorted(b["staleness"] for b in buckets)
 
 
 def test_stop_run_ends_the_run_cleanly(run):

@@ -62,7 +62,7 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
     m, v = ckpt.adam["exp_avg"], ckpt.adam["exp_avg_sq"]
     payload = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
-        "config": ckpt.config.to_dict(), "version": int(ckpt.version),
+        "config": ckpt.config.persistable(), "version": int(ckpt.version),
         "weights": weights, "adam_step": int(ckpt.adam["step"]), "adam_exp_avg": m, "adam_exp_avg_sq": v,
         "layout": [[name, list(shape)] for name, shape in ckpt.layout],
         "counters": {k: int(v) for k, v in ckpt.counters.items()}, "run_id": str(ckpt.run_id),
@@ -77,6 +77,11 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        directory = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(directory)  # the rename itself survives a power loss
+        finally:
+            os.close(directory)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -17,6 +17,7 @@ STALENESS_BOUNDARIES = [0.5, 1.5, 2.5, 3.5, 4.5, 8.5, 16.5, 32.5]
 class RunMetrics:
     def __init__(self, run_id: str):
         self.tags = {"run": run_id}
+        self._test: dict[str, float] = {}
         run = ("run",)
         self.episodes = metrics.Counter("aec_episodes_total", "Episodes whose gradient was applied",
                                         tag_keys=run + ("worker",))
@@ -52,7 +53,13 @@ class RunMetrics:
                 self.train_error.set(summary[f"errors/train_{j}"], tags={**self.tags, "joint": j, "worker": w})
         for kind, value in rates.items():
             self.rate.set(value, tags={**self.tags, "kind": kind})
+        # Set again with every push: Ray's exporter drops a gauge series not recorded within
+        # its export window, and evaluations come minutes apart (the test error vanished
+        # from a live run's endpoint between them).
+        for j, value in self._test.items():
+            self.test_error.set(value, tags={**self.tags, "joint": j})
 
     def on_test(self, result: dict) -> None:
-        for j in JOINTS:
-            self.test_error.set(result[j], tags={**self.tags, "joint": j})
+        self._test = {j: result[j] for j in JOINTS}
+        for j, value in self._test.items():
+            self.test_error.set(value, tags={**self.tags, "joint": j})

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import collections
 import os
+import sys
 import threading
 import time
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -34,16 +36,17 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam
-from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl
+from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
+from aec_dist.storage import RunStorage, Syncer
 
 HEARTBEAT_LOST_S = 60.0
 """A worker silent for this long is reported lost."""
 LOSS_BLOCK = 50
 """Training numbers enter the history as means over blocks of this many episodes."""
 CURVE_PREFIXES = ("losses/", "rewards/", "errors/train_")
-DROP_REASONS = ("stale", "nonfinite", "restart", "budget", "malformed")
+DROP_REASONS = ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")
 
 
 class ParameterServer:
@@ -84,13 +87,21 @@ class ParameterServer:
         self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
         self.last_checkpoint = {"path": str(self.ckpt_path) if source else "", "version": self.version,
                                 "time": time.time() if source else 0.0}
+        self._save_lock = threading.Lock()  # one save at a time: a checkpoint never goes back a version
+        log_path = self.run_dir / "metrics.jsonl"
+        # Going back to a checkpoint rolls back the steps logged after it (a crash of this
+        # server, or of the launcher before --resume): no step is ever in the log twice.
+        self.rolled_back = truncate_jsonl(log_path, self.counters["episodes"])
         self.history = self._history_from_log()
         self._block: list[dict[str, float]] = []
-        self.log = JsonlLogger(self.run_dir / "metrics.jsonl")  # every record: the source of truth
-        self.tensorboard = (WindowMeanLogger(TensorBoardLogger(self.run_dir / "tensorboard"))
-                            if config.tensorboard else None)
+        self.log = JsonlLogger(log_path)  # every record: the source of truth
+        self.tensorboard = (WindowMeanLogger(TensorBoardLogger(
+            self.run_dir / "tensorboard", purge_step=self.counters["episodes"] + 1 if source else None))
+            if config.tensorboard else None)
         self.metrics = RunMetrics(run_id)
         self._published: tuple[int, list] | None = None
+        self.storage = RunStorage(config.storage) if config.storage else None
+        self.syncer = Syncer(self.storage, self.run_dir, config.storage_sync_s) if self.storage else None
 
     def _checkpoint_to_restore(self, resume: str) -> Path | None:
         """After a crash of this run: its own latest checkpoint; else the --resume one."""
@@ -138,8 +149,10 @@ class ParameterServer:
             elif not (isinstance(push.gradient, np.ndarray) and push.gradient.dtype == np.float32
                       and push.gradient.shape == self.flat.shape):
                 reason = "malformed"
-            elif not np.isfinite(push.gradient).all():
+            elif not np.isfinite(largest := float(np.abs(push.gradient).max())):
                 reason = "nonfinite"
+            elif largest > self.config.max_gradient:
+                reason = "too_large"  # finite, but its square would overflow Adam's state (or nearly)
             if reason == "applied":
                 self.adam.step(self.flat, push.gradient)
                 self.version += 1
@@ -227,13 +240,27 @@ class ParameterServer:
         return self._save()
 
     def _save(self) -> dict:
-        with self._lock:
-            ckpt = checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
-                                         adam=self.adam.state_dict(), layout=self.layout,
-                                         counters=dict(self.counters), run_id=self.run_id)
-        path = checkpoint.save(ckpt, self.ckpt_path)
-        self.last_checkpoint = {"path": str(path), "version": ckpt.version, "time": time.time()}
-        return dict(self.last_checkpoint)
+        """The periodic save (grad thread) and RequestCheckpoint (control thread) take turns;
+        each copies the state when its turn comes, so the file's version only goes up."""
+        with self._save_lock:
+            with self._lock:
+                ckpt = checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
+                                             adam=self.adam.state_dict(), layout=self.layout,
+                                             counters=dict(self.counters), run_id=self.run_id)
+            try:
+                path = checkpoint.save(ckpt, self.ckpt_path)
+            except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
+                self.last_checkpoint["error"] = f"version {ckpt.version} not saved: {e.strerror or e}"
+                print(f"checkpoint {self.last_checkpoint['error']}", file=sys.stderr, flush=True)
+                return dict(self.last_checkpoint)
+            self.last_checkpoint = {"path": str(path), "version": ckpt.version, "time": time.time()}
+            if self.storage is not None:
+                try:
+                    self.storage.upload(path)
+                    self.last_checkpoint["stored"] = self.storage.uri
+                except Exception as e:  # noqa: BLE001 - the local checkpoint stands; the status says so
+                    self.last_checkpoint["error"] = f"version {ckpt.version} not copied to {self.storage.uri}: {e}"
+            return dict(self.last_checkpoint)
 
     @ray.method(concurrency_group="control")
     def request_stop(self) -> None:
@@ -293,6 +320,8 @@ class ParameterServer:
         self.log.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
+        if self.syncer is not None:
+            self.syncer.stop()  # a last copy, with everything closed and flushed
 
 
 def actor_name(run_id: str) -> str:
@@ -302,7 +331,11 @@ def actor_name(run_id: str) -> str:
 def _restarted_by_ray() -> bool:
     """Whether Ray restarted this actor (False outside an actor, as in unit tests)."""
     context = ray.get_runtime_context() if ray.is_initialized() else None
-    return bool(context and context.get_actor_id() and context.was_current_actor_reconstructed)
+    if not (context and context.get_actor_id()):
+        return False
+    with warnings.catch_warnings():  # Ray's property reads its own deprecated `actor_id` (Ray 2.61)
+        warnings.simplefilter("ignore")
+        return bool(context.was_current_actor_reconstructed)
 
 
 def create(config: Config, run_id: str, resume: str, node_id: str):

@@ -62,7 +62,8 @@ class BinocularHeadEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, config: Config | None = None, stimuli: StimulusSet | None = None, frame_cache: int = 0):
+    def __init__(self, config: Config | None = None, stimuli: StimulusSet | None = None, frame_cache: int = 0,
+                 render_mode: str | None = "rgb_array"):
         """frame_cache: keep this many retina frames of controlled episodes (12 KiB each),
         least recently used first out: an evaluator's episodes repeat many of their states
         from one evaluation to the next (every reset's two frames, and whatever the greedy
@@ -77,7 +78,9 @@ class BinocularHeadEnv(gym.Env):
         self.observation_space = gym.spaces.Dict(
             parvo_fine=box(6), parvo_coarse=box(6), magno_fine=box(12), magno_coarse=box(12))
         self.action_space = gym.spaces.MultiDiscrete([len(ACTIONS)] * len(JOINTS))
-        self.render_mode = "rgb_array"
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        self.render_mode = render_mode
         self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
         self._turns_left: list[int] = []
         self._crop_name = ""

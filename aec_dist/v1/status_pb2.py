@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61\x65\x63_dist/v1/status.proto\x12\x0b\x61\x65\x63_dist.v1\"\x12\n\x10GetStatusRequest\"(\n\x12WatchStatusRequest\x12\x12\n\ninterval_s\x18\x01 \x01(\x01\"\x9a\x06\n\x06Status\x12\x0e\n\x06run_id\x18\x01 \x01(\t\x12\r\n\x05state\x18\x02 \x01(\t\x12/\n\x06\x63onfig\x18\x03 \x03(\x0b\x32\x1f.aec_dist.v1.Status.ConfigEntry\x12\x16\n\x0eweight_version\x18\x04 \x01(\x03\x12\x17\n\x0fupdates_applied\x18\x05 \x01(\x03\x12@\n\x0fupdates_dropped\x18\x06 \x03(\x0b\x32\'.aec_dist.v1.Status.UpdatesDroppedEntry\x12\x10\n\x08\x65pisodes\x18\x07 \x01(\x03\x12\x17\n\x0f\x65pisodes_target\x18\x08 \x01(\x03\x12*\n\x07workers\x18\t \x03(\x0b\x32\x19.aec_dist.v1.WorkerStatus\x12+\n\nthroughput\x18\n \x01(\x0b\x32\x17.aec_dist.v1.Throughput\x12/\n\x06latest\x18\x0b \x03(\x0b\x32\x1f.aec_dist.v1.Status.LatestEntry\x12,\n\x0blatest_test\x18\x0c \x01(\x0b\x32\x17.aec_dist.v1.TestErrors\x12)\n\tstaleness\x18\r \x01(\x0b\x32\x16.aec_dist.v1.Staleness\x12\x34\n\x0flast_checkpoint\x18\x0e \x01(\x0b\x32\x1b.aec_dist.v1.CheckpointInfo\x12\x12\n\nupdated_at\x18\x0f \x01(\x01\x12\x1a\n\x12server_incarnation\x18\x10 \x01(\t\x12\x17\n\x0fserver_restarts\x18\x11 \x01(\x03\x12\x13\n\x0bstop_reason\x18\x12 \x01(\t\x12\x16\n\x0eserver_node_id\x18\x13 \x01(\t\x1a-\n\x0b\x43onfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x1a\x35\n\x13UpdatesDroppedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x1a-\n\x0bLatestEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\xca\x01\n\x0cWorkerStatus\x12\r\n\x05index\x18\x01 \x01(\x05\x12\r\n\x05state\x18\x02 \x01(\t\x12\x0f\n\x07node_id\x18\x03 \x01(\t\x12\x0b\n\x03pid\x18\x04 \x01(\x05\x12\x10\n\x08\x65pisodes\x18\x05 \x01(\x03\x12\x16\n\x0elast_staleness\x18\x06 \x01(\x03\x12\x16\n\x0elast_heartbeat\x18\x07 \x01(\x01\x12\x17\n\x0fheartbeat_age_s\x18\x08 \x01(\x01\x12\x10\n\x08restarts\x18\t \x01(\x05\x12\x11\n\tlast_loss\x18\n \x01(\t\";\n\nThroughput\x12\x16\n\x0e\x65pisodes_per_s\x18\x01 \x01(\x01\x12\x15\n\rupdates_per_s\x18\x02 \x01(\x01\"\xa1\x01\n\tStaleness\x12\x0c\n\x04mean\x18\x01 \x01(\x01\x12\x0b\n\x03max\x18\x02 \x01(\x03\x12\r\n\x05\x62ound\x18\x03 \x01(\x03\x12\x38\n\thistogram\x18\x04 \x03(\x0b\x32%.aec_dist.v1.Staleness.HistogramEntry\x1a\x30\n\x0eHistogramEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\"n\n\nTestErrors\x12\x11\n\tavailable\x18\x01 \x01(\x08\x12\x0b\n\x03pan\x18\x02 \x01(\x01\x12\x0c\n\x04tilt\x18\x03 \x01(\x01\x12\x10\n\x08vergence\x18\x04 \x01(\x01\x12\x0f\n\x07\x65pisode\x18\x05 \x01(\x03\x12\x0f\n\x07version\x18\x06 \x01(\x03\"\'\n\x11GetHistoryRequest\x12\x12\n\nmax_points\x18\x01 \x01(\x05\"\x7f\n\tLossPoint\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\x03\x12\x32\n\x06values\x18\x02 \x03(\x0b\x32\".aec_dist.v1.LossPoint.ValuesEntry\x1a-\n\x0bValuesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"Y\n\x07History\x12&\n\x05tests\x18\x01 \x03(\x0b\x32\x17.aec_dist.v1.TestErrors\x12&\n\x06losses\x18\x02 \x03(\x0b\x32\x16.aec_dist.v1.LossPoint\"\x1a\n\x18RequestCheckpointRequest\"=\n\x0e\x43heckpointInfo\x12\x0c\n\x04path\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x03\x12\x0c\n\x04time\x18\x03 \x01(\x01\" \n\x0eStopRunRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"2\n\x0fStopRunResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\r\n\x05state\x18\x02 \x01(\t2\xfa\x02\n\rStatusService\x12?\n\tGetStatus\x12\x1d.aec_dist.v1.GetStatusRequest\x1a\x13.aec_dist.v1.Status\x12\x45\n\x0bWatchStatus\x12\x1f.aec_dist.v1.WatchStatusRequest\x1a\x13.aec_dist.v1.Status0\x01\x12\x42\n\nGetHistory\x12\x1e.aec_dist.v1.GetHistoryRequest\x1a\x14.aec_dist.v1.History\x12W\n\x11RequestCheckpoint\x12%.aec_dist.v1.RequestCheckpointRequest\x1a\x1b.aec_dist.v1.CheckpointInfo\x12\x44\n\x07StopRun\x12\x1b.aec_dist.v1.StopRunRequest\x1a\x1c.aec_dist.v1.StopRunResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61\x65\x63_dist/v1/status.proto\x12\x0b\x61\x65\x63_dist.v1\"\x12\n\x10GetStatusRequest\"(\n\x12WatchStatusRequest\x12\x12\n\ninterval_s\x18\x01 \x01(\x01\"\xbd\x06\n\x06Status\x12\x0e\n\x06run_id\x18\x01 \x01(\t\x12\r\n\x05state\x18\x02 \x01(\t\x12/\n\x06\x63onfig\x18\x03 \x03(\x0b\x32\x1f.aec_dist.v1.Status.ConfigEntry\x12\x16\n\x0eweight_version\x18\x04 \x01(\x03\x12\x17\n\x0fupdates_applied\x18\x05 \x01(\x03\x12@\n\x0fupdates_dropped\x18\x06 \x03(\x0b\x32\'.aec_dist.v1.Status.UpdatesDroppedEntry\x12\x10\n\x08\x65pisodes\x18\x07 \x01(\x03\x12\x17\n\x0f\x65pisodes_target\x18\x08 \x01(\x03\x12*\n\x07workers\x18\t \x03(\x0b\x32\x19.aec_dist.v1.WorkerStatus\x12+\n\nthroughput\x18\n \x01(\x0b\x32\x17.aec_dist.v1.Throughput\x12/\n\x06latest\x18\x0b \x03(\x0b\x32\x1f.aec_dist.v1.Status.LatestEntry\x12,\n\x0blatest_test\x18\x0c \x01(\x0b\x32\x17.aec_dist.v1.TestErrors\x12)\n\tstaleness\x18\r \x01(\x0b\x32\x16.aec_dist.v1.Staleness\x12\x34\n\x0flast_checkpoint\x18\x0e \x01(\x0b\x32\x1b.aec_dist.v1.CheckpointInfo\x12\x12\n\nupdated_at\x18\x0f \x01(\x01\x12\x1a\n\x12server_incarnation\x18\x10 \x01(\t\x12\x17\n\x0fserver_restarts\x18\x11 \x01(\x03\x12\x13\n\x0bstop_reason\x18\x12 \x01(\t\x12\x16\n\x0eserver_node_id\x18\x13 \x01(\t\x12\x12\n\nserver_pid\x18\x14 \x01(\x05\x12\r\n\x05\x65rror\x18\x15 \x01(\t\x1a-\n\x0b\x43onfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x1a\x35\n\x13UpdatesDroppedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x1a-\n\x0bLatestEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\xca\x01\n\x0cWorkerStatus\x12\r\n\x05index\x18\x01 \x01(\x05\x12\r\n\x05state\x18\x02 \x01(\t\x12\x0f\n\x07node_id\x18\x03 \x01(\t\x12\x0b\n\x03pid\x18\x04 \x01(\x05\x12\x10\n\x08\x65pisodes\x18\x05 \x01(\x03\x12\x16\n\x0elast_staleness\x18\x06 \x01(\x03\x12\x16\n\x0elast_heartbeat\x18\x07 \x01(\x01\x12\x17\n\x0fheartbeat_age_s\x18\x08 \x01(\x01\x12\x10\n\x08restarts\x18\t \x01(\x05\x12\x11\n\tlast_loss\x18\n \x01(\t\";\n\nThroughput\x12\x16\n\x0e\x65pisodes_per_s\x18\x01 \x01(\x01\x12\x15\n\rupdates_per_s\x18\x02 \x01(\x01\"\xd4\x01\n\tStaleness\x12\x0c\n\x04mean\x18\x01 \x01(\x01\x12\x0b\n\x03max\x18\x02 \x01(\x03\x12\r\n\x05\x62ound\x18\x03 \x01(\x03\x12<\n\thistogram\x18\x04 \x03(\x0b\x32%.aec_dist.v1.Staleness.HistogramEntryB\x02\x18\x01\x12-\n\x07\x62uckets\x18\x05 \x03(\x0b\x32\x1c.aec_dist.v1.StalenessBucket\x1a\x30\n\x0eHistogramEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\"3\n\x0fStalenessBucket\x12\x11\n\tstaleness\x18\x01 \x01(\x03\x12\r\n\x05\x63ount\x18\x02 \x01(\x03\"n\n\nTestErrors\x12\x11\n\tavailable\x18\x01 \x01(\x08\x12\x0b\n\x03pan\x18\x02 \x01(\x01\x12\x0c\n\x04tilt\x18\x03 \x01(\x01\x12\x10\n\x08vergence\x18\x04 \x01(\x01\x12\x0f\n\x07\x65pisode\x18\x05 \x01(\x03\x12\x0f\n\x07version\x18\x06 \x01(\x03\"\'\n\x11GetHistoryRequest\x12\x12\n\nmax_points\x18\x01 \x01(\x05\"\x7f\n\tLossPoint\x12\x0f\n\x07\x65pisode\x18\x01 \x01(\x03\x12\x32\n\x06values\x18\x02 \x03(\x0b\x32\".aec_dist.v1.LossPoint.ValuesEntry\x1a-\n\x0bValuesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"Y\n\x07History\x12&\n\x05tests\x18\x01 \x03(\x0b\x32\x17.aec_dist.v1.TestErrors\x12&\n\x06losses\x18\x02 \x03(\x0b\x32\x16.aec_dist.v1.LossPoint\"\x1a\n\x18RequestCheckpointRequest\"L\n\x0e\x43heckpointInfo\x12\x0c\n\x04path\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\x03\x12\x0c\n\x04time\x18\x03 \x01(\x01\x12\r\n\x05\x65rror\x18\x04 \x01(\t\" \n\x0eStopRunRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"2\n\x0fStopRunResponse\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\r\n\x05state\x18\x02 \x01(\t2\xfa\x02\n\rStatusService\x12?\n\tGetStatus\x12\x1d.aec_dist.v1.GetStatusRequest\x1a\x13.aec_dist.v1.Status\x12\x45\n\x0bWatchStatus\x12\x1f.aec_dist.v1.WatchStatusRequest\x1a\x13.aec_dist.v1.Status0\x01\x12\x42\n\nGetHistory\x12\x1e.aec_dist.v1.GetHistoryRequest\x1a\x14.aec_dist.v1.History\x12W\n\x11RequestCheckpoint\x12%.aec_dist.v1.RequestCheckpointRequest\x1a\x1b.aec_dist.v1.CheckpointInfo\x12\x44\n\x07StopRun\x12\x1b.aec_dist.v1.StopRunRequest\x1a\x1c.aec_dist.v1.StopRunResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -39,6 +39,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_STATUS_LATESTENTRY']._serialized_options = b'8\001'
   _globals['_STALENESS_HISTOGRAMENTRY']._loaded_options = None
   _globals['_STALENESS_HISTOGRAMENTRY']._serialized_options = b'8\001'
+  _globals['_STALENESS'].fields_by_name['histogram']._loaded_options = None
+  _globals['_STALENESS'].fields_by_name['histogram']._serialized_options = b'\030\001'
   _globals['_LOSSPOINT_VALUESENTRY']._loaded_options = None
   _globals['_LOSSPOINT_VALUESENTRY']._serialized_options = b'8\001'
   _globals['_GETSTATUSREQUEST']._serialized_start=41
@@ -46,39 +48,41 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_WATCHSTATUSREQUEST']._serialized_start=61
   _globals['_WATCHSTATUSREQUEST']._serialized_end=101
   _globals['_STATUS']._serialized_start=104
-  _globals['_STATUS']._serialized_end=898
-  _globals['_STATUS_CONFIGENTRY']._serialized_start=751
-  _globals['_STATUS_CONFIGENTRY']._serialized_end=796
-  _globals['_STATUS_UPDATESDROPPEDENTRY']._serialized_start=798
-  _globals['_STATUS_UPDATESDROPPEDENTRY']._serialized_end=851
-  _globals['_STATUS_LATESTENTRY']._serialized_start=853
-  _globals['_STATUS_LATESTENTRY']._serialized_end=898
-  _globals['_WORKERSTATUS']._serialized_start=901
-  _globals['_WORKERSTATUS']._serialized_end=1103
-  _globals['_THROUGHPUT']._serialized_start=1105
-  _globals['_THROUGHPUT']._serialized_end=1164
-  _globals['_STALENESS']._serialized_start=1167
-  _globals['_STALENESS']._serialized_end=1328
-  _globals['_STALENESS_HISTOGRAMENTRY']._serialized_start=1280
-  _globals['_STALENESS_HISTOGRAMENTRY']._serialized_end=1328
-  _globals['_TESTERRORS']._serialized_start=1330
-  _globals['_TESTERRORS']._serialized_end=1440
-  _globals['_GETHISTORYREQUEST']._serialized_start=1442
-  _globals['_GETHISTORYREQUEST']._serialized_end=1481
-  _globals['_LOSSPOINT']._serialized_start=1483
-  _globals['_LOSSPOINT']._serialized_end=1610
-  _globals['_LOSSPOINT_VALUESENTRY']._serialized_start=1565
-  _globals['_LOSSPOINT_VALUESENTRY']._serialized_end=1610
-  _globals['_HISTORY']._serialized_start=1612
-  _globals['_HISTORY']._serialized_end=1701
-  _globals['_REQUESTCHECKPOINTREQUEST']._serialized_start=1703
-  _globals['_REQUESTCHECKPOINTREQUEST']._serialized_end=1729
-  _globals['_CHECKPOINTINFO']._serialized_start=1731
-  _globals['_CHECKPOINTINFO']._serialized_end=1792
-  _globals['_STOPRUNREQUEST']._serialized_start=1794
-  _globals['_STOPRUNREQUEST']._serialized_end=1826
-  _globals['_STOPRUNRESPONSE']._serialized_start=1828
-  _globals['_STOPRUNRESPONSE']._serialized_end=1878
-  _globals['_STATUSSERVICE']._serialized_start=1881
-  _globals['_STATUSSERVICE']._serialized_end=2259
+  _globals['_STATUS']._serialized_end=933
+  _globals['_STATUS_CONFIGENTRY']._serialized_start=786
+  _globals['_STATUS_CONFIGENTRY']._serialized_end=831
+  _globals['_STATUS_UPDATESDROPPEDENTRY']._serialized_start=833
+  _globals['_STATUS_UPDATESDROPPEDENTRY']._serialized_end=886
+  _globals['_STATUS_LATESTENTRY']._serialized_start=888
+  _globals['_STATUS_LATESTENTRY']._serialized_end=933
+  _globals['_WORKERSTATUS']._serialized_start=936
+  _globals['_WORKERSTATUS']._serialized_end=1138
+  _globals['_THROUGHPUT']._serialized_start=1140
+  _globals['_THROUGHPUT']._serialized_end=1199
+  _globals['_STALENESS']._serialized_start=1202
+  _globals['_STALENESS']._serialized_end=1414
+  _globals['_STALENESS_HISTOGRAMENTRY']._serialized_start=1366
+  _globals['_STALENESS_HISTOGRAMENTRY']._serialized_end=1414
+  _globals['_STALENESSBUCKET']._serialized_start=1416
+  _globals['_STALENESSBUCKET']._serialized_end=1467
+  _globals['_TESTERRORS']._serialized_start=1469
+  _globals['_TESTERRORS']._serialized_end=1579
+  _globals['_GETHISTORYREQUEST']._serialized_start=1581
+  _globals['_GETHISTORYREQUEST']._serialized_end=1620
+  _globals['_LOSSPOINT']._serialized_start=1622
+  _globals['_LOSSPOINT']._serialized_end=1749
+  _globals['_LOSSPOINT_VALUESENTRY']._serialized_start=1704
+  _globals['_LOSSPOINT_VALUESENTRY']._serialized_end=1749
+  _globals['_HISTORY']._serialized_start=1751
+  _globals['_HISTORY']._serialized_end=1840
+  _globals['_REQUESTCHECKPOINTREQUEST']._serialized_start=1842
+  _globals['_REQUESTCHECKPOINTREQUEST']._serialized_end=1868
+  _globals['_CHECKPOINTINFO']._serialized_start=1870
+  _globals['_CHECKPOINTINFO']._serialized_end=1946
+  _globals['_STOPRUNREQUEST']._serialized_start=1948
+  _globals['_STOPRUNREQUEST']._serialized_end=1980
+  _globals['_STOPRUNRESPONSE']._serialized_start=1982
+  _globals['_STOPRUNRESPONSE']._serialized_end=2032
+  _globals['_STATUSSERVICE']._serialized_start=2035
+  _globals['_STATUSSERVICE']._serialized_end=2413
 # @@protoc_insertion_point(module_scope)

@@ -17,7 +17,7 @@ class WatchStatusRequest(_message.Message):
     def __init__(self, interval_s: _Optional[float] = ...) -> None: ...
 
 class Status(_message.Message):
-    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id")
+    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id", "server_pid", "error")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -58,6 +58,8 @@ class Status(_message.Message):
     SERVER_RESTARTS_FIELD_NUMBER: _ClassVar[int]
     STOP_REASON_FIELD_NUMBER: _ClassVar[int]
     SERVER_NODE_ID_FIELD_NUMBER: _ClassVar[int]
+    SERVER_PID_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
     run_id: str
     state: str
     config: _containers.ScalarMap[str, str]
@@ -77,7 +79,9 @@ class Status(_message.Message):
     server_restarts: int
     stop_reason: str
     server_node_id: str
-    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ...) -> None: ...
+    server_pid: int
+    error: str
+    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ..., server_pid: _Optional[int] = ..., error: _Optional[str] = ...) -> None: ...
 
 class WorkerStatus(_message.Message):
     __slots__ = ("index", "state", "node_id", "pid", "episodes", "last_staleness", "last_heartbeat", "heartbeat_age_s", "restarts", "last_loss")
@@ -112,7 +116,7 @@ class Throughput(_message.Message):
     def __init__(self, episodes_per_s: _Optional[float] = ..., updates_per_s: _Optional[float] = ...) -> None: ...
 
 class Staleness(_message.Message):
-    __slots__ = ("mean", "max", "bound", "histogram")
+    __slots__ = ("mean", "max", "bound", "histogram", "buckets")
     class HistogramEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -124,11 +128,21 @@ class Staleness(_message.Message):
     MAX_FIELD_NUMBER: _ClassVar[int]
     BOUND_FIELD_NUMBER: _ClassVar[int]
     HISTOGRAM_FIELD_NUMBER: _ClassVar[int]
+    BUCKETS_FIELD_NUMBER: _ClassVar[int]
     mean: float
     max: int
     bound: int
     histogram: _containers.ScalarMap[int, int]
-    def __init__(self, mean: _Optional[float] = ..., max: _Optional[int] = ..., bound: _Optional[int] = ..., histogram: _Optional[_Mapping[int, int]] = ...) -> None: ...
+    buckets: _containers.RepeatedCompositeFieldContainer[StalenessBucket]
+    def __init__(self, mean: _Optional[float] = ..., max: _Optional[int] = ..., bound: _Optional[int] = ..., histogram: _Optional[_Mapping[int, int]] = ..., buckets: _Optional[_Iterable[_Union[StalenessBucket, _Mapping]]] = ...) -> None: ...
+
+class StalenessBucket(_message.Message):
+    __slots__ = ("staleness", "count")
+    STALENESS_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    staleness: int
+    count: int
+    def __init__(self, staleness: _Optional[int] = ..., count: _Optional[int] = ...) -> None: ...
 
 class TestErrors(_message.Message):
     __slots__ = ("available", "pan", "tilt", "vergence", "episode", "version")
@@ -180,14 +194,16 @@ class RequestCheckpointRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class CheckpointInfo(_message.Message):
-    __slots__ = ("path", "version", "time")
+    __slots__ = ("path", "version", "time", "error")
     PATH_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     TIME_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
     path: str
     version: int
     time: float
-    def __init__(self, path: _Optional[str] = ..., version: _Optional[int] = ..., time: _Optional[float] = ...) -> None: ...
+    error: str
+    def __init__(self, path: _Optional[str] = ..., version: _Optional[int] = ..., time: _Optional[float] = ..., error: _Optional[str] = ...) -> None: ...
 
 class StopRunRequest(_message.Message):
     __slots__ = ("reason",)

@@ -1,13 +1,19 @@
 # A RayJob: a cluster made for one training run, removed when it ends (KubeRay >= 1.5.1).
+#   kubectl apply -f deploy/kuberay/runs-pvc.yaml   # once: the volume the runs live on
 #   kubectl apply -f deploy/kuberay/rayjob.yaml
 #   kubectl logs -f job/aec-dist-train      # the launcher's progress
+# The run directory is on the PersistentVolumeClaim "aec-dist-runs", not on the head pod's
+# disk (deleted with the pod): checkpoints, logs and TensorBoard outlive the cluster, and
+# a new RayJob continues the run with --resume /runs/rayjob. Without a volume, a bucket
+# does the same: --storage s3://BUCKET/runs/rayjob (credentials from the pod's service
+# account or AWS_* variables), then --resume s3://BUCKET/runs/rayjob.
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
   name: aec-dist-train
 spec:
   entrypoint: >-
-    python -m aec_dist.launch --workers 8 --episodes 10000 --run-dir /home/ray/runs/rayjob
+    python -m aec_dist.launch --workers 8 --episodes 10000 --run-dir /runs/rayjob
     --grpc-address 0.0.0.0:50051
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600
@@ -32,6 +38,11 @@ spec:
                 - {containerPort: 8265, name: dashboard}
                 - {containerPort: 8080, name: metrics}
                 - {containerPort: 50051, name: aec-status}
+              volumeMounts:
+                - {name: runs, mountPath: /runs}
+          volumes:
+            - name: runs
+              persistentVolumeClaim: {claimName: aec-dist-runs}
     workerGroupSpecs:
       - groupName: cpu
         replicas: 2

@@ -1,0 +1,134 @@
+"""Durable run storage: a copy of a run directory's files at a URI, kept as the run goes.
+
+    --storage /mnt/shared/runs/exp1        a local or mounted path (a PVC, NFS)
+    --storage s3://bucket/runs/exp1        S3 (or any S3-protocol store: ?endpoint_override=host:port&scheme=http)
+    --storage gs://bucket/runs/exp1        Google Cloud Storage
+
+through pyarrow.fs, the way Ray Train and Tune name `storage_path`. The run directory
+stays on the local disk (appends, locks, TensorBoard are local file operations); the
+parameter server copies each checkpoint there as soon as it is written, and the logs
+(metrics.jsonl, run.json, TensorBoard events) every `storage_sync_s` and at the end.
+`--resume URI` fetches the run from there first: a run survives the loss of the disk (a
+pod's, a node's) up to its last checkpoint, with its log up to the last sync.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+CHECKPOINT = "checkpoint.pt"
+LOGS = ("metrics.jsonl", "metrics.rolled_back.jsonl", "run.json")
+"""The logs a run keeps in its storage, besides tensorboard/ (the token never goes there)."""
+
+
+class StorageError(RuntimeError):
+    """The storage URI cannot be used: the message says why."""
+
+
+def is_uri(text: str) -> bool:
+    return "://" in text
+
+
+class RunStorage:
+    """The files of one run at `uri` (a folder, created when first written)."""
+
+    def __init__(self, uri: str):
+        try:
+            from pyarrow import fs
+        except ImportError as e:  # pragma: no cover - a dependency of the project
+            raise StorageError("--storage needs pyarrow") from e
+        self.uri = uri
+        try:
+            self.fs, self.root = fs.FileSystem.from_uri(uri if is_uri(uri) else str(Path(uri).resolve()))
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds for a bad URI
+            raise StorageError(f"--storage {uri}: {e}") from e
+        self._fs_module = fs
+        self._lock = threading.Lock()
+
+    def _path(self, name: str) -> str:
+        return f"{self.root.rstrip('/')}/{name}"
+
+    def check(self) -> None:
+        """Fail now (with a clear error), not at the first checkpoint, if it cannot be written."""
+        try:
+            self.fs.create_dir(self.root, recursive=True)
+            with self.fs.open_output_stream(self._path(".aec_dist_write_test")) as out:
+                out.write(b"ok")
+            self.fs.delete_file(self._path(".aec_dist_write_test"))
+        except Exception as e:  # noqa: BLE001
+            raise StorageError(f"cannot write to --storage {self.uri}: {e}") from e
+
+    def upload(self, local: Path, name: str | None = None) -> None:
+        """Copy one local file there (written whole, then visible: S3 and GCS objects appear
+        at close; a local path is written to a temporary name and moved)."""
+        name = name or local.name
+        parent = Path(name).parent
+        with self._lock:
+            self.fs.create_dir(self._path(str(parent)) if str(parent) != "." else self.root, recursive=True)
+            tmp = self._path(str(parent / f".{Path(name).name}.part")) if not is_uri(self.uri) else self._path(name)
+            with local.open("rb") as src, self.fs.open_output_stream(tmp) as out:
+                while chunk := src.read(1 << 22):
+                    out.write(chunk)
+            if tmp != self._path(name):
+                self.fs.move(tmp, self._path(name))
+
+    def upload_logs(self, run_dir: Path) -> None:
+        """The run's logs and TensorBoard events (those that exist; the checkpoint is copied
+        when it is written)."""
+        for name in LOGS:
+            if (run_dir / name).is_file():
+                self.upload(run_dir / name)
+        board = run_dir / "tensorboard"
+        if board.is_dir():
+            for event in sorted(board.iterdir()):
+                if event.is_file():
+                    self.upload(event, f"tensorboard/{event.name}")
+
+    def exists(self, name: str) -> bool:
+        info = self.fs.get_file_info(self._path(name))
+        return info.type == self._fs_module.FileType.File
+
+    def download_run(self, run_dir: Path) -> list[str]:
+        """Fetch the run's files into run_dir; returns the names fetched."""
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fetched = []
+        names = [CHECKPOINT, *LOGS]
+        selector = self._fs_module.FileSelector(self._path("tensorboard"), allow_not_found=True)
+        names += [f"tensorboard/{Path(i.path).name}" for i in self.fs.get_file_info(selector)
+                  if i.type == self._fs_module.FileType.File]
+        for name in names:
+            if name != "run.json" and self.exists(name):
+                (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
+                with self.fs.open_input_stream(self._path(name)) as src, (run_dir / name).open("wb") as out:
+                    while chunk := src.read(1 << 22):
+                        out.write(chunk)
+                fetched.append(name)
+        return fetched
+
+
+class Syncer:
+    """Uploads a run's logs every `every_s` seconds in a background thread, and at stop."""
+
+    def __init__(self, storage: RunStorage, run_dir: Path, every_s: float):
+        self.storage, self.run_dir, self.every_s = storage, run_dir, every_s
+        self._stop = threading.Event()
+        self.error = ""
+        self._thread = threading.Thread(target=self._loop, name="aec-storage-sync", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.sync()
+
+    def sync(self) -> None:
+        try:
+            self.storage.upload_logs(self.run_dir)
+            self.error = ""
+        except Exception as e:  # noqa: BLE001 - reported in the status; the run goes on
+            self.error = f"{type(e).__name__}: {e}"
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=60)
+        self.sync()
