@@ -264,6 +264,84 @@ def _save(fig, path: Path, figures: dict, caption: str) -> None:
     figures[path.name] = caption
 
 
+ANIMATED_STARTS = {"vergence": 4.0, "pan": 4.0, "tilt": -4.0}
+"""The behaviour episodes the report animates: one start per joint (test stimulus 0, 2 m)."""
+ANIMATION_ITERATIONS = 20
+
+
+def record_episode(env: BinocularHeadEnv, agent: Agent, joint: str, start: float, iterations: int,
+                   distance: float) -> dict:
+    """One greedy behaviour episode (the other joints at zero error): both eyes' fine
+    views (32x32 RGB each) and the three joints' errors, at every iteration."""
+    env.reset(options={"stimulus": 0, "distance": distance, f"{joint}_error": start})
+    frames, errors = [], []
+    for i in range(iterations + 1):
+        fine = env.magno()[0, 6:]  # the current frame's fine scale: [L, R], 3 channels each
+        frames.append(np.concatenate([fine[:3].transpose(1, 2, 0), fine[3:].transpose(1, 2, 0)], axis=1))
+        errors.append([env.errors()[j] for j in JOINTS])
+        if i < iterations:
+            env.step(agent.look(env.magno()).q.argmax(axis=1))
+    return {"frames": np.stack(frames), "errors": np.array(errors)}
+
+
+def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
+    """A GIF per animated start (Pillow, through matplotlib): the untrained head (random
+    weights) beside the trained one, both eyes' fine views and the joint errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    env = BinocularHeadEnv(config)
+    trained = AECNet()
+    trained.set_flat(weights)
+    heads = {"untrained (random weights)": Agent(init_weights(config.seed + 1_000)[0]), "trained": Agent(trained)}
+    figures: dict[str, str] = {}
+    try:
+        for joint, start in ANIMATED_STARTS.items():
+            episodes = {name: record_episode(env, agent, joint, start, ANIMATION_ITERATIONS, config.eval_distance)
+                        for name, agent in heads.items()}
+            fig, axes = plt.subplots(2, 2, figsize=(8, 6), gridspec_kw={"height_ratios": [1, 1.1]})
+            images, lines = [], []
+            for col, (name, episode) in enumerate(episodes.items()):
+                ax = axes[0, col]
+                images.append(ax.imshow(episode["frames"][0], interpolation="nearest"))
+                ax.set_title(f"{name}\nleft | right eye, fine scale", fontsize=9)
+                ax.axis("off")
+                ax = axes[1, col]
+                for k in range(len(JOINTS)):
+                    ax.plot(episode["errors"][:, k], color="0.8", lw=0.8)
+                lines.append(ax.plot([], [], "o-", color="C3", label=f"{joint} error")[0])
+                ax.axhline(0, color="k", lw=0.6)
+                ax.set_xlim(0, ANIMATION_ITERATIONS)
+                ax.set_ylim(-max(5.0, abs(start) + 1), max(5.0, abs(start) + 1))
+                ax.set_xlabel("iteration")
+                ax.set_ylabel(UNITS[joint], fontsize=8)
+                ax.legend(loc="upper right", fontsize=8)
+            column = JOINTS.index(joint)
+
+            def update(i, episodes=episodes, images=images, lines=lines, column=column):
+                for image, line, episode in zip(images, lines, episodes.values()):
+                    image.set_data(episode["frames"][i])
+                    line.set_data(np.arange(i + 1), episode["errors"][: i + 1, column])
+                return [*images, *lines]
+
+            fig.suptitle(f"{joint} start {start:+g} ({UNITS[joint]}), test stimulus 0 at {config.eval_distance:g} m",
+                         fontsize=10)
+            name = f"behaviour_{joint}.gif"
+            FuncAnimation(fig, update, frames=ANIMATION_ITERATIONS + 1, blit=True).save(
+                out / name, writer=PillowWriter(fps=4))
+            plt.close(fig)
+            final = {n: float(e["errors"][-1, column]) for n, e in episodes.items()}
+            figures[name] = (f"Animation: a {joint} error of {start:+g} {UNITS[joint]}, 20 greedy iterations, the "
+                             f"other joints at zero error; grey, the other joints' errors. Final {joint} error: "
+                             + ", ".join(f"{n} {v:+.2f}" for n, v in final.items()) + ".")
+    finally:
+        env.close()
+    return figures
+
+
 def write_index(out: Path, figures: dict[str, str], results: dict, curves: dict, source: str) -> None:
     test = results["test_error"]
     rows = "".join(f"<tr><td>{j}</td><td>{test[j]:.3f} {UNITS[j]}</td></tr>" for j in JOINTS)
@@ -314,6 +392,8 @@ def main(argv: list[str] | None = None) -> int:
                        ("policy", policy_probabilities(results["controlled"])), ("training_curves", curves)]:
         (out / f"{name}.json").write_text(json.dumps(data) + "\n")
     figures = draw(results, curves, out)
+    print("animations", flush=True)
+    figures.update(animate(config, ckpt.weights, out))
     write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}")
     t = results["test_error"]
     print("test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS))

@@ -88,3 +88,22 @@ def test_bad_inputs_are_clear_errors(run_dir, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert evaluate.main([str(run_dir), "--out", str(tmp_path / "o"), "--stimuli", str(tmp_path / "empty")]) == 2
     assert "holds no images" in capsys.readouterr().err
+
+
+def test_animations_show_both_eyes_untrained_beside_trained(report):
+    for joint in ("vergence", "pan", "tilt"):
+        path = report / f"behaviour_{joint}.gif"
+        with Image.open(path) as gif:
+            assert gif.format == "GIF" and gif.n_frames == evaluate.ANIMATION_ITERATIONS + 1
+            first = np.asarray(gif.convert("RGB"))
+            gif.seek(gif.n_frames - 1)
+            last = np.asarray(gif.convert("RGB"))
+            assert first.std() > 5 and not np.array_equal(first, last)  # pictures that move
+    index = (report / "index.html").read_text()
+    assert all(f'src="behaviour_{j}.gif"' in index for j in ("vergence", "pan", "tilt"))
+
+
+def test_a_recorded_episode_is_the_simulator_s_views_and_errors(env):
+    episode = evaluate.record_episode(env, Agent(AECNet()), "vergence", 4.0, iterations=3, distance=2.0)
+    assert episode["frames"].shape == (4, 32, 64, 3) and episode["errors"].shape == (4, 3)
+    assert episode["errors"][0, 2] == pytest.approx(4.0) and episode["errors"][0, :2].tolist() == [0.0, 0.0]
