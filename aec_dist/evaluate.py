@@ -304,6 +304,9 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
                         for name, agent in heads.items()}
             fig, axes = plt.subplots(2, 2, figsize=(8, 6), gridspec_kw={"height_ratios": [1, 1.1]})
             images, lines = [], []
+            column = JOINTS.index(joint)
+            reach = max(float(np.abs(e["errors"][:, column]).max()) for e in episodes.values())
+            limit = max(5.0, min(30.0, reach + 1.0))  # an untrained head may run far off
             for col, (name, episode) in enumerate(episodes.items()):
                 ax = axes[0, col]
                 images.append(ax.imshow(episode["frames"][0], interpolation="nearest"))
@@ -315,11 +318,10 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
                 lines.append(ax.plot([], [], "o-", color="C3", label=f"{joint} error")[0])
                 ax.axhline(0, color="k", lw=0.6)
                 ax.set_xlim(0, ANIMATION_ITERATIONS)
-                ax.set_ylim(-max(5.0, abs(start) + 1), max(5.0, abs(start) + 1))
+                ax.set_ylim(-limit, limit)
                 ax.set_xlabel("iteration")
                 ax.set_ylabel(UNITS[joint], fontsize=8)
                 ax.legend(loc="upper right", fontsize=8)
-            column = JOINTS.index(joint)
 
             def update(i, episodes=episodes, images=images, lines=lines, column=column):
                 for image, line, episode in zip(images, lines, episodes.values()):
@@ -334,9 +336,12 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
                 out / name, writer=PillowWriter(fps=4))
             plt.close(fig)
             final = {n: float(e["errors"][-1, column]) for n, e in episodes.items()}
+            limit_note = (_joint_limit_note({"pan_tilt_range_deg": config.pan_tilt_range_deg, "starts": [start]})
+                          if joint != "vergence" else "")
             figures[name] = (f"Animation: a {joint} error of {start:+g} {UNITS[joint]}, 20 greedy iterations, the "
-                             f"other joints at zero error; grey, the other joints' errors. Final {joint} error: "
-                             + ", ".join(f"{n} {v:+.2f}" for n, v in final.items()) + ".")
+                             f"other joints at zero error; grey, the other joints' errors; a blank view is the "
+                             f"screen out of sight. Final {joint} error: "
+                             + ", ".join(f"{n} {v:+.2f}" for n, v in final.items()) + "." + limit_note)
     finally:
         env.close()
     return figures

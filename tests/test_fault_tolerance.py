@@ -3,6 +3,7 @@ parameter server are SIGKILLed and come back; SIGINT ends the run cleanly."""
 
 import json
 import os
+import re
 import signal
 import time
 
@@ -90,6 +91,9 @@ def test_sigint_checkpoints_and_exits_cleanly(run):
     assert run["proc"].returncode == 0, out
     assert time.time() - start < 45
     assert "stopped by SIGINT" in out
+    # the run's own line for the killed worker: which one, what it lost, that it is back
+    assert re.search(r"^worker 0 back \(restart 1, pid \d+\): lost its episode in flight; replay buffer restored "
+                     r"from the server \(\d+ transitions\)$", out, re.M), out
     ckpt = checkpoint.load(run["cwd"] / "run")
     assert ckpt.version >= last["version"] and ckpt.run_id == run["run_id"]
     rid = run["run_id"]

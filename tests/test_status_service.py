@@ -3,6 +3,7 @@ loopback, during a short real training run on a `ray start` cluster."""
 
 import json
 import os
+import re
 import shutil
 import stat
 import subprocess
@@ -14,6 +15,7 @@ import urllib.request
 from pathlib import Path
 
 import grpc
+import numpy as np
 import pytest
 import ray
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -218,6 +220,23 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
     text = wait_for(scraped, 120, interval=2, what="application metrics on the node's endpoint")
     assert f'run="{run_id}"' in text and 'worker="0"' in text and 'loss="ae_parvo"' in text
     assert 'joint="vergence"' in text
+    # The Grafana dashboard's every query names series a real run exports: a dropped push
+    # (malformed, sent to the run's own server) makes the drop counter appear too.
+    from aec_dist.interfaces import Push
+
+    server = ray.get_actor(f"aec-param-server-{run_id}", namespace="aec_dist")
+    tag, _ = ray.get(server.latest.remote())
+    empty = dict(magno=np.zeros((1, 2, 12, 32, 32), np.uint8), actions=np.zeros((1, 3), np.int64),
+                 rewards=np.zeros((1, 3), np.float32))
+    assert ray.get(server.push.remote(Push(worker=0, base=tag, gradient=np.zeros(3, np.float32), **empty))).reason \
+        == "malformed"
+    dashboard = json.loads((Path(__file__).parent.parent / "deploy" / "grafana" / "aec_dist.json").read_text())
+    queried = {name for p in dashboard["panels"] for t in p["targets"] for name in re.findall(r"ray_aec_\w+", t["expr"])}
+    assert len(queried) >= 8 and len({p["title"] for p in dashboard["panels"]}) == len(dashboard["panels"])
+    text = wait_for(lambda: (t := urllib.request.urlopen(request, timeout=10).read().decode())
+                    and all(f"{name}{{" in t for name in queried) and t, 90, interval=3,
+                    what="every series the dashboard queries")
+    assert all(f"{name}{{" in text for name in queried)
 
 
 def test_staleness_buckets_read_by_a_client_that_is_not_python(run):

@@ -1,0 +1,57 @@
+"""The run's metrics on a real node's Prometheus endpoint, over the minutes between
+evaluations: Ray's exporter drops a gauge series that is not recorded again within about
+30 s (measured), so the test error is recorded again with every push."""
+
+import os
+import time
+import urllib.request
+
+import pytest
+import ray
+
+from tests.ray_helpers import attached_cluster
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with attached_cluster(num_cpus=1) as c:
+        yield c
+
+
+@ray.remote(num_cpus=0)
+class Recorder:
+    """The parameter server's RunMetrics, driven as the server drives it."""
+
+    def __init__(self):
+        from aec_dist.param_server.metrics import RunMetrics
+
+        self.metrics = RunMetrics("metrics-test")
+
+    def evaluation(self):
+        self.metrics.on_test({"pan": 0.7, "tilt": 0.8, "vergence": 0.3})
+
+    def push(self):
+        self.metrics.on_push(0, "applied", 1, 5, {"losses/ae_parvo": 0.01, "errors/train_pan": 1.0},
+                             {"episodes_per_s": 8.0, "updates_per_s": 8.0})
+
+
+def scrape() -> str:
+    node = next(n for n in ray.nodes() if n["Alive"])
+    token = open(os.path.expanduser("~/.ray/auth_token")).read().strip()
+    request = urllib.request.Request(f"http://{node['NodeManagerAddress']}:{node['MetricsExportPort']}/metrics",
+                                     headers={"Authorization": f"Bearer {token}"})
+    return urllib.request.urlopen(request, timeout=10).read().decode()
+
+
+def test_the_test_error_stays_on_the_endpoint_between_evaluations(cluster):
+    recorder = Recorder.remote()
+    ray.get([recorder.evaluation.remote(), recorder.push.remote()])
+    start = time.time()
+    seen_at = []
+    while time.time() - start < 50:  # longer than the exporter keeps a series not recorded again
+        ray.get(recorder.push.remote())  # training goes on; no evaluation
+        text = scrape()
+        if 'ray_aec_test_error_1{' in text and 'joint="vergence"' in text:
+            seen_at.append(time.time() - start)
+        time.sleep(5)
+    assert seen_at and max(seen_at) > 40, seen_at  # still there ~45 s after the evaluation
