@@ -170,9 +170,7 @@ class Launcher:
         import ray
 
         status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
-        alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
-        for line in self.health.update(status["workers"], alive):
-            print(line, flush=True)
+        self._report_health(status)
         self.run.set(status=status, status_time=time.time())
         done, _ = ray.wait(self.runs, num_returns=len(self.runs), timeout=0)
         for ref in done:
@@ -240,12 +238,23 @@ class Launcher:
         except Exception:  # noqa: BLE001 - the run is failing already; say what is left
             return None
 
+    def _report_health(self, status: dict) -> None:
+        import ray
+
+        alive = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+        for line in self.health.update(status["workers"], alive):
+            print(line, flush=True)
+
     def poll_quietly(self) -> None:
+        """The last status of a run that is ending, with the worker events no poll saw yet
+        (a worker that re-registered after the last poll)."""
         import ray
 
         try:
-            self.run.set(status=ray.get(self.server.status.remote(), timeout=10), status_time=time.time())
-        except Exception:  # noqa: BLE001 - the run is ending; the last status stands
+            status = ray.get(self.server.status.remote(), timeout=10)
+            self.run.set(status=status, status_time=time.time())
+            self._report_health(status)
+        except Exception:  # noqa: BLE001 - the run is ending (a crash loop included); the last status stands
             pass
 
     def shutdown(self) -> None:

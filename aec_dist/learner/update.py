@@ -63,6 +63,8 @@ def pixel_patches(magno: np.ndarray | torch.Tensor) -> torch.Tensor:
     """(B, 2 scales, 12, 32, 32) uint8 -> (2 scales, B, 49, 768) uint8: each sample's
     magno patches, one row per 8x8 patch of the 7x7 grid, flattened as (channel, y, x).
     The replay buffer keeps its transitions in this form too (see ReplayBuffer)."""
+    if isinstance(magno, np.ndarray) and not magno.flags.writeable:
+        magno = magno.copy()  # e.g. a mirror from Ray's object store: torch warns on read-only arrays
     m = torch.as_tensor(magno)
     b = m.shape[0]
     u = m.unfold(3, PATCH, STRIDE).unfold(4, PATCH, STRIDE)  # (B, 2, 12, 7, 7, 8, 8)
