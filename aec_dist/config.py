@@ -88,10 +88,18 @@ class Config:
     # --- distributed (SPEC §8) ---
     workers: int = 2
     """Simulator worker actors, 1 CPU each."""
+    mode: Literal["gradients", "learner"] = "gradients"
+    """gradients: workers push gradients (the paper); learner: workers push episodes, the server computes each update."""
     address: str = ""
     """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one; "local": embedded."""
-    max_staleness: int = 8
-    """Gradients computed on weights older than this many versions are dropped."""
+    max_staleness: int = -1
+    """Drop gradients computed on weights older than this many versions; -1: 3*workers+8, following a resize."""
+    wait_for_nodes: bool = False
+    """With more workers than free CPUs, wait placement_timeout_s for nodes to join (autoscaling) instead of refusing."""
+    placement_timeout_s: float = 60.0
+    """Seconds to wait for the workers' CPUs to be reserved (at start and on a resize)."""
+    wire: Literal["fp32", "bf16"] = "fp32"
+    """Gradient encoding on the way to the server: bf16 halves the 4.5 MB of each push (rounded to nearest)."""
     max_gradient: float = 1e6
     """Pushes with a gradient entry larger than this in magnitude are dropped (real ones stay below ~10)."""
     checkpoint_every: int = 500
@@ -121,13 +129,17 @@ class Config:
                     "vergence_max_deg", "episode_length", "ae_lr", "critic_lr",
                     "buffer_size", "batch_size", "torch_threads", "eval_distance",
                     "eval_stimuli", "workers", "checkpoint_every", "reward_scale", "max_gradient", "storage_sync_s",
-                    "log_every"]
+                    "log_every", "placement_timeout_s"]
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ["episodes", "screen_speed_max", "eval_every", "max_staleness"]:
+        for name in ["episodes", "screen_speed_max", "eval_every"]:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.max_staleness < -1:
+            raise ConfigError(f"max_staleness must be >= 0, or -1 for 3*workers+8; got {self.max_staleness}")
+        if self.mode == "gradients":  # in learner mode no gradient is ever stale
+            check_staleness_bound(self.max_staleness, self.workers)
         if self.screen_distance_max < self.screen_distance_min:
             raise ConfigError(
                 f"screen_distance_max ({self.screen_distance_max}) must be >= "
@@ -183,6 +195,37 @@ class Config:
         if not isinstance(values, dict):
             raise ConfigError(f"config file {path} must hold a table of field values")
         return cls.from_dict(values, source=str(path))
+
+
+def staleness_bound(max_staleness: int, workers: int) -> int:
+    """The bound in force: max_staleness, or with -1 (the default) 3*workers+8.
+
+    Why 3N+8: a worker has at most one push in flight. While the server keeps up, the
+    other N-1 workers each push about once during one worker's cycle, so staleness is
+    about N-1 (measured: mean 1.5 with 2 workers); when the server is the bottleneck,
+    every worker's push waits in its queue and staleness approaches 2N (measured with
+    benchmarks.scale: mean 125, p99 127 at 64 workers); N more covers uneven cycles and
+    the publishing interval, +8 the bursts of a start or a server restart. Measured: no
+    stale drop at any N run there (benchmarks/results/scale.json)."""
+    return 3 * workers + 8 if max_staleness == -1 else max_staleness
+
+
+def check_staleness_bound(max_staleness: int, workers: int) -> None:
+    """Refuse a bound that would drop most gradients: staleness is about workers-1, so a
+    bound below that drops more than half of them (0 with N > 1 drops almost all)."""
+    if max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
+        raise ConfigError(
+            f"max_staleness {max_staleness} with {workers} workers would drop most gradients (their staleness is "
+            f"about workers-1 = {workers - 1}); leave it at -1 (3*workers+8 = {3 * workers + 8}) or give >= "
+            f"{2 * workers}" + (" (0, the synchronous mode, is for 1 worker)" if max_staleness == 0 else ""))
+
+
+def staleness_warning(max_staleness: int, workers: int) -> str:
+    """A warning for a bound that will drop some gradients in a normal run ("" if none)."""
+    if max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
+        return (f"warning: max_staleness {max_staleness} is below 2*workers = {2 * workers}: expect some gradients "
+                f"dropped as stale (the default, -1, is 3*workers+8 = {3 * workers + 8})")
+    return ""
 
 
 def _check_types(cfg: Config) -> None:

@@ -29,14 +29,21 @@ class Push:
     worker: int
     base: WeightsTag
     """The weights the episode was played and the gradient computed with."""
-    gradient: np.ndarray
-    """float32, the flat layout of AECNet."""
+    gradient: np.ndarray | None
+    """The flat layout of AECNet: float32, or with --wire bf16 its bfloat16 bits as uint16;
+    None in learner mode (the server computes the update)."""
     magno: np.ndarray
     actions: np.ndarray
     rewards: np.ndarray
-    """The episode's transitions (mirrored by the server so a restarted worker keeps its buffer)."""
+    """The episode's transitions (mirrored by the server so a restarted worker keeps its
+    buffer; in learner mode, the learner's own replay buffer for that worker)."""
     summary: dict[str, float] = field(default_factory=dict)
     """The episode's numbers for monitoring: errors/, rewards/, losses/, perf/."""
+    batch: tuple[np.ndarray, np.ndarray] | None = None
+    """Learner mode: the batch the worker drew from its own seeded stream, as
+    ReplayBuffer.draw gives it (distinct slots, counts), after adding this episode."""
+    sent_at: float = 0.0
+    """Unix time the worker sent it (the server reports how long pushes wait)."""
 
 
 @dataclass
@@ -48,9 +55,12 @@ class PushReply:
     vector of the network's size)."""
     latest: WeightsTag
     weights_ref: list
-    """[ObjectRef of Weights] for `latest`, wrapped in a list so Ray passes the reference."""
+    """[ObjectRef of Weights] for `latest`, wrapped in a list so Ray passes the reference;
+    empty unless max_staleness is 0 (only the synchronous worker adopts the reply's weights:
+    the others ask for the newest at the top of their loop)."""
     stop: bool
-    """The run is over (episode budget reached or stop requested): leave the loop."""
+    """Leave the loop: the run is over (episode budget reached, stop requested) or this
+    worker was removed by a resize."""
 
 
 class WeightSource(Protocol):

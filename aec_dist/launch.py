@@ -26,11 +26,22 @@ import json
 import signal
 import socket
 import sys
+import threading
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from aec_dist.config import Config, build_parser, config_from_args
+from aec_dist.config import (
+    Config,
+    ConfigError,
+    build_parser,
+    check_staleness_bound,
+    config_from_args,
+    staleness_bound,
+    staleness_warning,
+)
 from aec_dist.learner import checkpoint
 from aec_dist.learner.update import resolve_precision
 from aec_dist.run_state import CrashLoop, EvalSchedule, RunState, WorkerHealth
@@ -41,9 +52,10 @@ from aec_dist.storage import RunStorage, StorageError, is_uri
 
 NAMESPACE = "aec_dist"
 """Ray namespace of every run's named actors (so other drivers and tools can find them)."""
-PLACEMENT_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 20.0
 """After a stop request, workers get this long to finish their episode before being killed."""
+REMOVE_TIMEOUT_S = 60.0
+"""A worker removed by a resize gets this long to finish its push before being killed."""
 STATUS_TIMEOUT_S = 60.0
 CHECKPOINT_TIMEOUT_S = 120.0
 FINAL_EVAL_TIMEOUT_S = 600.0
@@ -53,6 +65,28 @@ POLL_S = 1.0
 
 class LaunchError(RuntimeError):
     """The run cannot start: the message says why and what to do."""
+
+
+class ResizeError(ValueError):
+    """A resize that cannot be done (bad count, no free CPU): the run goes on unchanged."""
+
+
+MAX_WORKERS = 10_000
+
+
+@dataclass
+class WorkerSlot:
+    """One worker actor of the run and the CPU reserved for it: a bundle of the start-up
+    placement group (kept for the run: a removed start-up worker's CPU is reused first by
+    a later resize), or a placement group of its own (added by a resize, removed with it)."""
+
+    index: int
+    actor: Any
+    run_ref: Any
+    placement_group: Any
+    bundle: int
+    own_group: bool
+    removing_since: float | None = None
 
 
 def check_inputs(config: Config) -> None:
@@ -127,41 +161,163 @@ class Launcher:
         self.evals: EvalSchedule | None = None
         self.eval_pending = None
         self.server = self.evaluator = self.placement_group = None
-        self.workers: list = []
-        self.runs: list = []
+        self.slots: dict[int, WorkerSlot] = {}
+        self.free_bundles: list[int] = []  # of the start-up placement group, from removed workers
+        self.removed: list[int] = []
+        self._slots_lock = threading.RLock()  # the gRPC thread resizes while the main thread polls
+        self._told = ""  # the server incarnation last told the worker count
 
     # --- start ---
     def start(self) -> None:
         import ray
-        from ray.util.placement_group import placement_group, remove_placement_group
 
-        from aec_dist.actors import evaluator, worker
+        from aec_dist.actors import evaluator
         from aec_dist.param_server import server
 
         cfg = self.config
         cpus = ray.cluster_resources().get("CPU", 0)
-        if cpus < cfg.workers:
-            raise LaunchError(f"cannot place {cfg.workers} workers: the cluster has {cpus:g} CPUs and each "
-                              f"worker needs 1 (start more nodes, or use --workers {int(cpus)})")
-        self.placement_group = placement_group([{"CPU": 1}] * cfg.workers, strategy="SPREAD")
-        if not self.placement_group.wait(timeout_seconds=PLACEMENT_TIMEOUT_S):
-            free = ray.available_resources().get("CPU", 0)
-            remove_placement_group(self.placement_group)
-            self.placement_group = None
-            raise LaunchError(f"could not place {cfg.workers} workers within {PLACEMENT_TIMEOUT_S:.0f} s: "
-                              f"{free:g} of {cpus:g} CPUs are free (other jobs hold the rest)")
+        learner = server.learner_cpus(cfg)
+        if cpus < cfg.workers + learner and not cfg.wait_for_nodes:
+            raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner
+                                                                         else "")
+                              + f": the cluster has {cpus:g} CPUs and each worker needs 1 (start more nodes, use "
+                              f"--workers {max(1, int(cpus) - learner)}, or on an autoscaling cluster "
+                              f"--wait-for-nodes)")
+        node = ray.get_runtime_context().get_node_id()
+        if not learner:
+            self._place_workers()
         (Path(cfg.run_dir) / "run.json").write_text(json.dumps(
             {"run_id": self.run_id, "started": time.time(), "config": cfg.persistable()}, indent=1) + "\n")
-        node = ray.get_runtime_context().get_node_id()
+        # in learner mode the server takes its CPUs on this node (the run directory's) first
         self.server = server.create(cfg, self.run_id, cfg.resume, node)
-        status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
+        try:
+            status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S if not learner
+                             else max(STATUS_TIMEOUT_S, cfg.placement_timeout_s))
+        except ray.exceptions.GetTimeoutError:
+            raise LaunchError(f"the learner could not start: it needs {learner} free CPU(s) on the launcher's node, "
+                              f"where the run directory is") from None
+        if learner:
+            self._place_workers()
         self.run.set(status=status, status_time=time.time())
         name = server.actor_name(self.run_id)
         self.evaluator = evaluator.create(cfg, name, self.run_id, node)
-        self.workers = [worker.create(cfg, i, name, self.placement_group, self.run_id)
-                        for i in range(cfg.workers)]
-        self.runs = [w.run.remote() for w in self.workers]
+        for i in range(cfg.workers):
+            self._add_worker(i, self.placement_group, i, own_group=False)
         self.evals = EvalSchedule(cfg.eval_every, status["counters"]["episodes"])
+
+    def _place_workers(self) -> None:
+        """Reserve a CPU per worker (spread over the nodes), or raise LaunchError."""
+        import ray
+        from ray.util.placement_group import placement_group, remove_placement_group
+
+        cfg = self.config
+        self.placement_group = placement_group([{"CPU": 1}] * cfg.workers, strategy="SPREAD")
+        if not self.placement_group.wait(timeout_seconds=cfg.placement_timeout_s):
+            free = ray.available_resources().get("CPU", 0)
+            remove_placement_group(self.placement_group)
+            self.placement_group = None
+            raise LaunchError(f"could not place {cfg.workers} workers within {cfg.placement_timeout_s:.0f} s: "
+                              f"{free:g} of {ray.cluster_resources().get('CPU', 0):g} CPUs are free (other jobs "
+                              f"hold the rest)")
+
+    def _add_worker(self, index: int, group, bundle: int, own_group: bool) -> None:
+        from aec_dist.actors import worker
+        from aec_dist.param_server import server
+
+        actor = worker.create(self.config, index, server.actor_name(self.run_id), group, bundle, self.run_id)
+        self.slots[index] = WorkerSlot(index, actor, actor.run.remote(), group, bundle, own_group)
+
+    # --- resize (a control call: the gRPC service's thread) ---
+    def resize(self, count: int) -> dict:
+        """Add or remove workers while the run trains. New workers take new indices (so
+        their own seed streams); removed ones are the newest, each stopping after its
+        push in flight is handled (its next reply says stop). Raises ResizeError."""
+        import ray
+
+        if not 1 <= count <= MAX_WORKERS:
+            raise ResizeError(f"workers must be in [1, {MAX_WORKERS}], got {count}")
+        if self.server is None or self.run.status.get("state") not in ("running", None):
+            raise ResizeError("the run is not training (starting, or stopping)")
+        try:
+            check_staleness_bound(self.config.max_staleness, count)
+        except ConfigError as e:
+            raise ResizeError(str(e)) from None
+        with self._slots_lock:
+            active = sorted(i for i, s in self.slots.items() if s.removing_since is None)
+            before, added, removed = len(active), [], []
+            if count < before:
+                removed = active[count - before:][::-1]
+                for i in removed:
+                    self.slots[i].removing_since = time.time()
+                self.removed += removed
+                # the removed ones push once more: the bound comes down when they are gone
+                ray.get(self.server.set_workers.remote(len(self.slots), self.removed), timeout=STATUS_TIMEOUT_S)
+            elif count > before:
+                needed = count - before
+                reserved = self._reserve(needed)  # all or nothing, before any worker starts
+                # the bound grows first, so the new workers' first pushes are not dropped as stale
+                ray.get(self.server.set_workers.remote(len(self.slots) + needed, self.removed),
+                        timeout=STATUS_TIMEOUT_S)
+                next_index = max([*self.slots, *self.removed, -1]) + 1
+                for index, (group, bundle, own) in zip(range(next_index, next_index + needed), reserved):
+                    self._add_worker(index, group, bundle, own_group=own)
+                    added.append(index)
+        text = f"resize: {before} -> {count} workers" + (f", added {added}" if added else "") + (
+            f", removing {removed} after their push in flight" if removed else "")
+        bound = staleness_bound(self.config.max_staleness, count)
+        print(f"{text}; staleness bound {bound}" + (f"  {w}" if (w := staleness_warning(
+            self.config.max_staleness, count)) else ""), flush=True)
+        return {"workers": count, "added": added, "removed": removed, "staleness_bound": bound}
+
+    def _reserve(self, needed: int) -> list[tuple[Any, int, bool]]:
+        """A CPU for each of `needed` new workers: freed bundles of the start-up group first,
+        then a placement group each. Raises ResizeError (reserving nothing) if they cannot
+        all be had within placement_timeout_s (at once, without --wait-for-nodes, when the
+        cluster's free CPUs are too few)."""
+        import ray
+        from ray.util.placement_group import placement_group, remove_placement_group
+
+        reused = self.free_bundles[:needed]
+        fresh = needed - len(reused)
+        free = ray.available_resources().get("CPU", 0)
+        total = ray.cluster_resources().get("CPU", 0)
+        if fresh > free and not self.config.wait_for_nodes:
+            raise ResizeError(f"no CPU for {fresh} more workers: {free:g} of {total:g} CPUs are free (each worker "
+                              f"needs 1; on an autoscaling cluster launch with --wait-for-nodes)")
+        groups = [placement_group([{"CPU": 1}]) for _ in range(fresh)]
+        deadline = time.time() + self.config.placement_timeout_s
+        if not all(g.wait(timeout_seconds=max(0.0, deadline - time.time())) for g in groups):
+            for g in groups:
+                remove_placement_group(g)
+            raise ResizeError(f"no CPU for {fresh} more workers within {self.config.placement_timeout_s:.0f} s "
+                              f"({ray.available_resources().get('CPU', 0):g} of "
+                              f"{ray.cluster_resources().get('CPU', 0):g} CPUs free)")
+        del self.free_bundles[:len(reused)]
+        return [(self.placement_group, b, False) for b in reused] + [(g, 0, True) for g in groups]
+
+    def _retire_finished(self) -> None:
+        """Free the removed workers whose run ended (or that ignored the stop for too long)."""
+        import ray
+        from ray.util.placement_group import remove_placement_group
+
+        with self._slots_lock:
+            for i, slot in sorted(self.slots.items()):
+                if slot.removing_since is None:
+                    continue
+                done = bool(ray.wait([slot.run_ref], timeout=0)[0])
+                if not done and time.time() - slot.removing_since < REMOVE_TIMEOUT_S:
+                    continue
+                played = ray.get(slot.run_ref) if done else None
+                ray.kill(slot.actor, no_restart=True)
+                if slot.own_group:
+                    remove_placement_group(slot.placement_group)
+                else:
+                    self.free_bundles.append(slot.bundle)
+                del self.slots[i]
+                self.server.set_workers.remote(len(self.slots), self.removed)
+                print(f"worker {i} removed: " + (f"stopped after its last push ({played} episodes in this process)"
+                                                  if done else f"killed after {REMOVE_TIMEOUT_S:.0f} s without "
+                                                  f"finishing its push"), flush=True)
 
     # --- watch ---
     def poll(self) -> dict:
@@ -172,7 +328,14 @@ class Launcher:
         status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
         self._report_health(status)
         self.run.set(status=status, status_time=time.time())
-        done, _ = ray.wait(self.runs, num_returns=len(self.runs), timeout=0)
+        self._retire_finished()
+        with self._slots_lock:
+            target = len(self.slots)  # the ones being removed still push
+            runs = [s.run_ref for s in self.slots.values() if s.removing_since is None]
+            if (status["workers_target"], status["incarnation"]) != (target, self._told):  # a restarted server
+                self.server.set_workers.remote(target, self.removed)
+                self._told = status["incarnation"]
+        done, _ = ray.wait(runs, num_returns=len(runs), timeout=0)
         for ref in done:
             ray.get(ref)  # re-raises a worker's own exception
         if self.eval_pending is not None and ray.wait([self.eval_pending], timeout=0)[0]:
@@ -214,7 +377,9 @@ class Launcher:
         import ray
 
         ray.get(self.server.request_stop.remote(), timeout=STATUS_TIMEOUT_S)
-        ray.wait(self.runs, num_returns=len(self.runs), timeout=STOP_TIMEOUT_S)
+        with self._slots_lock:
+            runs = [s.run_ref for s in self.slots.values()]
+        ray.wait(runs, num_returns=len(runs), timeout=STOP_TIMEOUT_S)
         ckpt = ray.get(self.server.save_checkpoint.remote(), timeout=CHECKPOINT_TIMEOUT_S)
         if self.eval_pending is not None:
             ray.wait([self.eval_pending], timeout=STOP_TIMEOUT_S if not evaluate else FINAL_EVAL_TIMEOUT_S)
@@ -261,9 +426,14 @@ class Launcher:
         import ray
         from ray.util.placement_group import remove_placement_group
 
-        for actor in [*self.workers, self.evaluator]:
+        with self._slots_lock:
+            slots = list(self.slots.values())
+        for actor in [*(s.actor for s in slots), self.evaluator]:
             if actor is not None:
                 ray.kill(actor, no_restart=True)
+        for slot in slots:
+            if slot.own_group:
+                remove_placement_group(slot.placement_group)
         if self.server is not None:
             try:
                 ray.get(self.server.close.remote(), timeout=10)
@@ -287,7 +457,7 @@ def progress_line(status: dict, elapsed: float, start_episodes: int = 0) -> str:
     target = status["episodes_target"] or "inf"
     eta = eta_text(c["episodes"], status["episodes_target"], start_episodes, elapsed)
     dropped = sum(v for k, v in c.items() if k.startswith("dropped_"))
-    workers = status["workers"]
+    workers = {i: w for i, w in status["workers"].items() if w["state"] != "removed"}
     running = sum(1 for w in workers.values() if w["state"] == "running")
     lost = [f"worker {i} lost ({w.get('last_loss', 'no heartbeat')})" for i, w in workers.items()
             if w["state"] == "lost"]
@@ -296,7 +466,9 @@ def progress_line(status: dict, elapsed: float, start_episodes: int = 0) -> str:
                  if test else "test: pending")
     return (f"[{elapsed / 60:6.1f} min, {eta}] episodes {c['episodes']}/{target} ({t['episodes_per_s']:.2f}/s)  "
             f"version {status['version']} ({t['updates_per_s']:.2f} updates/s, {dropped} dropped)  "
-            f"staleness mean {s['mean']:.2f} max {s['max']}  {test_text}  workers {running}/{len(workers)} running"
+            + (f"learner backlog {status.get('push_backlog', 0.0):.1f}  " if status.get("mode") == "learner"
+               else f"staleness mean {s['mean']:.2f} max {s['max']}  ")
+            + f"{test_text}  workers {running}/{len(workers)} running"
             + (": " + ", ".join(lost) if lost else ""))
 
 
@@ -399,7 +571,9 @@ def _run(config: Config) -> int:
         print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}, gradients in "
               f"{resolve_precision(config.precision)} (--precision {config.precision}, as resolved on this CPU)"
               + (f", resumed from {status['restored_from']} at version {status['version']}"
-                 if status.get("restored_from") else ""), flush=True)
+                 if status.get("restored_from") else "")
+              + f", staleness bound {status['staleness']['bound']}"
+              + (f"\n{w}" if (w := staleness_warning(config.max_staleness, config.workers)) else ""), flush=True)
         last_print = 0.0
         first = status["counters"]["episodes"]
         while not run.stop_reason and not launcher.finished():

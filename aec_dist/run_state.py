@@ -48,6 +48,8 @@ class WorkerHealth:
         clock = time.strftime("%H:%M:%S", time.localtime(now))
         events = []
         for i, w in sorted(workers.items()):
+            if w.get("state") == "removed":  # by a resize: not a loss
+                continue
             node = w.get("node", "")
             seen = self._nodes.setdefault(i, set())
             if node:

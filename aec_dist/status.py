@@ -1,15 +1,19 @@
 """Show the status of a running aec_dist launch over gRPC.
 
     python -m aec_dist.status [--address HOST:PORT] [--watch [--interval S]] [--json]
+    python -m aec_dist.status --resize N [--token-file RUN_DIR/grpc_token]
 
 A readable table (the run, its workers, errors, throughput), or with --json one JSON
-object per status (for scripts; with --watch, one per line).
+object per status (for scripts; with --watch, one per line). --resize adds or removes
+workers of the running launch (a control call: it needs the run's token, from
+--token-file, else $AEC_GRPC_TOKEN).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -31,7 +35,8 @@ def table(s: pb.Status) -> str:
         f"{s.updates_applied}, dropped: {dropped}",
         f"throughput {s.throughput.episodes_per_s:.2f} episodes/s, {s.throughput.updates_per_s:.2f} updates/s   "
         f"staleness mean {s.staleness.mean:.2f}, max {s.staleness.max} (bound {s.staleness.bound})   "
-        f"server restarts {s.server_restarts} (node {s.server_node_id[:12] or '-'})",
+        f"server restarts {s.server_restarts} (node {s.server_node_id[:12] or '-'})   workers {s.workers_target}"
+        + (f"   learner backlog {s.push_backlog:.1f}" if s.mode == "learner" else ""),
     ]
     t = s.latest_test
     lines.append("test error (px, px/iteration): " + ("  ".join(f"{j} {getattr(t, j):.3f}" for j in JOINTS)
@@ -69,9 +74,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --watch: print every this many seconds instead of on change")
     parser.add_argument("--json", action="store_true", help="JSON instead of a table")
     parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the run to answer")
+    parser.add_argument("--resize", type=int, metavar="N", default=None,
+                        help="change the run's number of workers to N (needs the token)")
+    parser.add_argument("--token-file", default="", help="the run's control token (<run dir>/grpc_token); "
+                        "else $AEC_GRPC_TOKEN")
     args = parser.parse_args(argv)
     if args.interval < 0:
         parser.error("--interval must be >= 0")
+    if args.resize is not None:
+        return resize(args, parser)
     with grpc.insecure_channel(args.address) as channel:
         stub = pb_grpc.StatusServiceStub(channel)
         try:
@@ -89,6 +100,29 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         except KeyboardInterrupt:
             return 0
+    return 0
+
+
+def resize(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not 1 <= args.resize <= 10_000:
+        parser.error(f"--resize must be in [1, 10000], got {args.resize}")
+    try:
+        token = (open(args.token_file).read().strip() if args.token_file else os.environ.get("AEC_GRPC_TOKEN", ""))
+    except OSError as e:
+        parser.error(f"cannot read --token-file {args.token_file}: {e.strerror}")
+    if not token:
+        parser.error("--resize needs the run's token: --token-file <run dir>/grpc_token, or $AEC_GRPC_TOKEN")
+    with grpc.insecure_channel(args.address) as channel:
+        stub = pb_grpc.StatusServiceStub(channel)
+        try:  # a new worker may wait for its CPU (the launch's --placement-timeout-s)
+            reply = stub.ResizeWorkers(pb.ResizeWorkersRequest(workers=args.resize), timeout=max(args.timeout, 120.0),
+                                       metadata=[("authorization", f"Bearer {token}")])
+        except grpc.RpcError as e:
+            print(f"error: {e.code().name}: {e.details()}", file=sys.stderr)
+            return 1
+    print(f"workers {reply.workers}" + (f", added {list(reply.added)}" if reply.added else "")
+          + (f", removing {list(reply.removed)} after their push in flight" if reply.removed else "")
+          + f"; staleness bound {reply.staleness_bound}")
     return 0
 
 

@@ -49,6 +49,8 @@ class RunControl(Protocol):
 
     def request_stop(self, reason: str) -> None: ...
 
+    def resize(self, count: int) -> dict: ...
+
 
 TOKEN_ENV = "AEC_GRPC_TOKEN"
 
@@ -84,6 +86,8 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.episodes, msg.episodes_target = c["episodes"], snap["episodes_target"]
     msg.server_incarnation, msg.server_restarts = snap["incarnation"], c.get("restarts", 0)
     msg.server_node_id, msg.server_pid = snap.get("node", ""), snap.get("pid", 0)
+    msg.workers_target, msg.writer_backlog = snap.get("workers_target", 0), snap.get("writer_backlog", 0)
+    msg.push_backlog, msg.mode = snap.get("push_backlog", 0.0), snap.get("mode", "")
     for index, w in sorted(snap["workers"].items()):
         msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
                         episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),
@@ -176,6 +180,19 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "reason must be at most 200 characters")
         self.run.request_stop(f"StopRun: {request.reason}" if request.reason else "StopRun")
         return pb.StopRunResponse(accepted=True, state="stopping")
+
+    async def ResizeWorkers(self, request, context):
+        await self._authorise(context)
+        if not 1 <= request.workers <= 10_000:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"workers must be in [1, 10000], got {request.workers}")
+        try:
+            done = await asyncio.get_running_loop().run_in_executor(None, self.run.resize, request.workers)
+        except ValueError as e:  # ResizeError: a bad count for the run, or no CPU for the new workers
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        except Exception as e:  # noqa: BLE001 - reported to the caller, the run goes on
+            await context.abort(grpc.StatusCode.UNAVAILABLE, f"resize failed: {type(e).__name__}: {e}")
+        return pb.ResizeWorkersResponse(workers=done["workers"], added=done["added"], removed=done["removed"],
+                                        staleness_bound=done["staleness_bound"])
 
 
 def _handlers(servicer: StatusServicer) -> grpc.GenericRpcHandler:

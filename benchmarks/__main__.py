@@ -63,6 +63,13 @@ def main() -> None:
     run = c["launch"]["2"]
     rows.append(("(c) launch, 2 workers, against the limit", f"{run['episodes_per_s']:.2f} episodes/s",
                  f"{m['cores']} cores at the cycle's limits: {limit:.1f}/s", f"{run['episodes_per_s'] / limit:.2f}"))
+    lm = c["learner_mode"]
+    rows.append(("(h) learner mode, 1 worker + learner", f"{lm['episodes_per_s']:.2f} episodes/s",
+                 f"gradients mode, 2 workers {c['launch']['2']['episodes_per_s']:.2f}/s",
+                 f"{lm['vs_gradients_2_workers']:.2f}"))
+    rows.append(("(h) learner alone (1 CPU)", f"{lm['learner_updates_per_s_alone']:.2f} updates/s",
+                 f"one worker plays {lm['worker_episodes_per_s_alone']:.2f} episodes/s",
+                 f"{lm['learner_updates_per_s_alone'] / lm['worker_episodes_per_s_alone']:.2f}"))
     s = c["server"]
     rows.append(("(d) parameter server",
                  f"{s['applied_per_s']:.0f} gradients/s, publish {s['publish_and_fetch_latency_ms_median']:.1f} ms",

@@ -7,7 +7,10 @@
     over the same steady window after a warm-up;
 (d) parameter-server gradients applied/s and weight-publish latency, against the rate
     the workers of (c) produce gradients;
-(e) bytes moved per update: gradient and transitions in, weights out.
+(e) bytes moved per update: gradient and transitions in, weights out;
+(h) --mode learner with 1 worker (its learner takes the other core) against --mode
+    gradients with 1 and 2 workers, and the learner's updates/s alone: how many
+    simulator workers one learner can feed.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ def process_cpu_s() -> dict[str, float]:
     return out
 
 
-def launch_rate(workers: int, seconds: float, eval_every: int = 0) -> dict:
+def launch_rate(workers: int, seconds: float, eval_every: int = 0, mode: str = "gradients") -> dict:
     """Run a real launch, stop it with SIGINT, read the rate off its log's steady window;
     with eval_every, also the CPU seconds of each of its evaluations (/proc)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,7 +79,7 @@ def launch_rate(workers: int, seconds: float, eval_every: int = 0) -> dict:
         proc = subprocess.Popen(
             [sys.executable, "-m", "aec_dist.launch", "--address", "local", "--workers", str(workers), "--episodes", "0",
              "--eval-every", str(eval_every), "--no-tensorboard", "--log-every", "1000", "--run-dir", str(run),
-             "--grpc-address", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             "--grpc-address", "127.0.0.1:0", "--mode", mode], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         log = run / "metrics.jsonl"
         deadline = time.time() + 180
         while not log.is_file() and time.time() < deadline and proc.poll() is None:
@@ -101,7 +104,8 @@ def launch_rate(workers: int, seconds: float, eval_every: int = 0) -> dict:
            "staleness_mean": float(np.mean(staleness)), "staleness_max": int(max(staleness)),
            "cpu_s_by_process": cpu, "window_s": seconds,
            **{f"{k}_mean": float(np.mean([r[f"perf/{k}"] for r in window if f"perf/{k}" in r]))
-              for k in ("gradient_s", "episode_s", "sim_s", "act_s", "fetch_s", "reply_wait_s", "cycle_cpu_s")}}
+              for k in ("gradient_s", "episode_s", "sim_s", "act_s", "fetch_s", "reply_wait_s", "cycle_cpu_s",
+                        "learner_update_s", "queue_s") if any(f"perf/{k}" in r for r in window)}}
     if eval_every:
         evals = [r for r in lines if "errors/test_pan" in r and t0 <= r["time"] <= t0 + seconds]
         out["evaluations_in_window"] = len(evals)
@@ -158,6 +162,8 @@ def run(seconds: float = 60.0) -> dict:
     # at the default cadence: one evaluation per Config().eval_every episodes
     evals_per_s = with_eval["episodes_per_s"] / Config().eval_every
     eval_share = with_eval["eval_cpu_s_each"] * evals_per_s / (os.cpu_count() or 1)
+    launches["learner-1"] = launch_rate(1, seconds, mode="learner")
+    learner = launches["learner-1"]
     server = server_capacity()
     produced = sum(launches[2]["per_worker_pushes_per_s"].values())
     per_worker = produced / 2
@@ -167,6 +173,14 @@ def run(seconds: float = 60.0) -> dict:
         "speedup_1_worker": launches[1]["episodes_per_s"] / single,
         "speedup_2_workers": launches[2]["episodes_per_s"] / single,
         "eval_share_of_machine_at_default_cadence": eval_share,
+        "learner_mode": {
+            "episodes_per_s": learner["episodes_per_s"],
+            "vs_gradients_1_worker": learner["episodes_per_s"] / launches[1]["episodes_per_s"],
+            "vs_gradients_2_workers": learner["episodes_per_s"] / launches[2]["episodes_per_s"],
+            "learner_updates_per_s_alone": 1.0 / learner["learner_update_s_mean"],
+            # a worker with no gradient to compute plays one episode per (sim + act + fetch)
+            "worker_episodes_per_s_alone": 1.0 / (learner["episode_s_mean"] + learner["fetch_s_mean"]),
+        },
         "server": server, "workers_push_per_s": produced,
         "server_headroom": server["applied_per_s"] / produced,
         "workers_one_server_can_feed": server["applied_per_s"] / per_worker,
@@ -188,6 +202,12 @@ def main() -> None:
         print(f"launch, {w} worker(s): {one['episodes_per_s']:.2f} episodes/s = "
               f"{r[f'speedup_{w}_worker' + ('s' if w == '2' else '')]:.2f}x; staleness mean {one['staleness_mean']:.2f} "
               f"max {one['staleness_max']}")
+    lm = r["learner_mode"]
+    print(f"learner mode, 1 worker + learner: {lm['episodes_per_s']:.2f} episodes/s = "
+          f"{lm['vs_gradients_1_worker']:.2f}x gradients mode with 1 worker, {lm['vs_gradients_2_workers']:.2f}x with "
+          f"2; the learner alone {lm['learner_updates_per_s_alone']:.2f} updates/s, a worker alone "
+          f"{lm['worker_episodes_per_s_alone']:.2f} episodes/s: one CPU learner feeds "
+          f"{lm['learner_updates_per_s_alone'] / lm['worker_episodes_per_s_alone']:.2f} workers")
     s = r["server"]
     print(f"parameter server: {s['applied_per_s']:.0f} gradients/s against {r['workers_push_per_s']:.2f}/s produced "
           f"by 2 workers = {r['server_headroom']:.0f}x headroom (~{r['workers_one_server_can_feed']:.0f} workers); "

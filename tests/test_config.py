@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs, staleness_bound, staleness_warning
 
 
 def parse(argv):
@@ -89,3 +89,24 @@ def test_console_scripts_run_the_entry_points(script, words):
     assert path.is_file(), f"{script} is not installed beside {sys.executable} (pip install -e .)"
     out = subprocess.run([str(path), "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and all(w in out.stdout for w in words), out.stdout + out.stderr
+
+
+def test_the_default_staleness_bound_follows_the_workers():
+    assert [staleness_bound(Config(workers=n).max_staleness, n) for n in (1, 2, 12, 64)] == [11, 14, 44, 200]
+    assert staleness_bound(5, 64) == 5  # an explicit bound is kept
+
+
+@pytest.mark.parametrize("workers, bound, refused", [(2, 0, True), (12, 8, True), (12, 11, False), (1, 0, False)])
+def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
+    if refused:
+        with pytest.raises(ConfigError, match="would drop most gradients"):
+            Config(workers=workers, max_staleness=bound)
+    else:
+        Config(workers=workers, max_staleness=bound)
+    with pytest.raises(ConfigError, match="max_staleness must be >= 0, or -1"):
+        Config(max_staleness=-2)
+
+
+def test_a_bound_below_twice_the_workers_warns():
+    assert "expect some gradients dropped as stale" in staleness_warning(10, 12)
+    assert staleness_warning(-1, 12) == staleness_warning(24, 12) == staleness_warning(0, 1) == ""

@@ -1,5 +1,6 @@
 """Fault tolerance on a real Ray cluster started with `ray start --head`: a worker and the
-parameter server are SIGKILLed and come back; SIGINT ends the run cleanly."""
+parameter server (in learner mode: the learner) are SIGKILLed and come back; SIGINT ends
+the run cleanly. Each test runs once per mode."""
 
 import json
 import os
@@ -16,16 +17,16 @@ from tests.ray_helpers import attached_cluster, start_launch, tiny, wait_for
 
 @pytest.fixture(scope="module")
 def cluster():
-    with attached_cluster() as c:
+    with attached_cluster(num_cpus=3) as c:  # 2 workers and, in learner mode, the learner
         yield c
 
 
-@pytest.fixture(scope="module")
-def run(cluster, tmp_path_factory):
+@pytest.fixture(scope="module", params=["gradients", "learner"])
+def run(cluster, tmp_path_factory, request):
     """A run joined to the cluster, going until stopped, checkpointing every 5 updates."""
     cwd = tmp_path_factory.mktemp("launch")
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
-                         "--checkpoint-every", "5", "--run-dir", "run", *tiny()], cwd=cwd)
+                         "--checkpoint-every", "5", "--mode", request.param, "--run-dir", "run", *tiny()], cwd=cwd)
     info = wait_for(lambda: (cwd / "run" / "run.json").is_file() and json.loads((cwd / "run" / "run.json").read_text()),
                     60, what="run.json")
     server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")

@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from aec_dist.config import Config
+from aec_dist.config import Config, staleness_bound
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
@@ -31,7 +31,7 @@ def test_embedded_run_to_completion(tmp_path):
     records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
     applied = [r for r in records if r.get("applied")]
     assert len(applied) == 24 and {r["worker"] for r in applied} == {0, 1}
-    assert all(0 <= r["perf/staleness"] <= Config().max_staleness for r in applied)
+    assert all(0 <= r["perf/staleness"] <= staleness_bound(Config().max_staleness, 2) for r in applied)
     assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
     tests = [r for r in records if "errors/test_vergence" in r]
     assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
@@ -60,14 +60,16 @@ def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(
         assert "cannot place 1 workers: the cluster has 0 CPUs" in out.stderr, out.stderr
 
 
-def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path):
-    """The synchronous limit of the asynchronous scheme: bit-identical weights."""
+@pytest.mark.parametrize("mode", ["gradients", "learner"])
+def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, mode):
+    """The synchronous limit of the asynchronous scheme: bit-identical weights, whether the
+    worker computes the gradient or the learner does (on the batch the worker drew)."""
     flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
-             "--run-dir", "run", *tiny()]
+             "--mode", mode, "--precision", "fp32", "--run-dir", "run", *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     distributed = checkpoint.load(tmp_path / "run")
-    trainer = Trainer(Config(seed=7, batch_size=20, buffer_size=100, torch_threads=1))
+    trainer = Trainer(Config(seed=7, batch_size=20, buffer_size=100, torch_threads=1, precision="fp32"))
     try:
         for _ in range(5):
             trainer.train_episode()
@@ -79,6 +81,9 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
 
 @pytest.mark.parametrize("flags,code,message", [
     (["--workers", "3"], 1, "cannot place 3 workers: the cluster has 2 CPUs"),
+    (["--workers", "3", "--wait-for-nodes", "--placement-timeout-s", "3"], 1,
+     "could not place 3 workers within 3 s"),  # waited for nodes that never came
+    (["--workers", "12", "--max-staleness", "8"], 2, "would drop most gradients"),
     (["--resume", "nowhere/checkpoint.pt"], 2, "no checkpoint at nowhere/checkpoint.pt"),
     (["--resume", "truncated.pt"], 2, "truncated.pt is not a readable checkpoint (corrupt or truncated)"),
     (["--stimuli", "empty"], 2, "holds no images"),
@@ -105,3 +110,21 @@ def test_resume_continues_versions_and_counters(tmp_path):
     assert "resumed from" in second.stdout
     b = checkpoint.load(tmp_path / "b")
     assert b.version == 10 and b.counters["episodes"] == 10 and b.adam["step"] == 10
+
+
+def test_a_learner_mode_run_learns(tmp_path):
+    """Workers push episodes, the learner computes every update (real batches of 200):
+    the autoencoders' and critics' losses fall within 120 episodes. (The test error only
+    falls below the untrained policy's after ~1 500 episodes, as in gradients mode.)"""
+    out = launch(["--workers", "1", "--mode", "learner", "--episodes", "120", "--eval-every", "0", "--eval-stimuli",
+                  "1", "--seed", "3", "--no-tensorboard", "--run-dir", "run"], cwd=tmp_path, timeout=400)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
+    applied = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if r.get("applied")]
+    assert len(applied) == 120 and all(r["perf/staleness"] == 0 for r in applied)  # never stale
+    assert all("perf/learner_update_s" in r and "perf/queue_s" in r and "perf/acting_lag" in r for r in applied)
+    assert "perf/gradient_s" not in applied[0] or applied[0]["perf/gradient_s"] < 0.01  # no gradient on the worker
+    for loss, factor in (("losses/ae_magno", 0.6), ("losses/ae_parvo", 0.6), ("losses/critic_vergence", 0.8)):
+        first = np.mean([r[loss] for r in applied[:20]])
+        last = np.mean([r[loss] for r in applied[-20:]])
+        assert last < factor * first, (loss, first, last)

@@ -74,7 +74,7 @@ def test_status_moves_and_agrees_with_the_parameter_server(run):
     assert later.weight_version <= server["version"] and later.episodes <= server["counters"]["episodes"]
     assert later.updates_applied == later.weight_version
     assert sorted(w.index for w in later.workers) == [0, 1] and all(w.state == "running" for w in later.workers)
-    assert later.throughput.episodes_per_s > 0 and later.staleness.bound == 8
+    assert later.throughput.episodes_per_s > 0 and later.staleness.bound == 3 * 2 + 8
     assert "losses/ae_parvo" in later.latest and "errors/train_vergence" in later.latest
     assert later.config["workers"] == "2" and later.episodes_target == 0
 

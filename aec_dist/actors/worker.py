@@ -7,6 +7,11 @@ answered at once (the server's control group never queues behind updates), so a
 worker never waits for another. Only with max_staleness 0 does it wait for its own
 push to be applied before playing on: the synchronous limit, which reproduces the
 single-process trainer exactly.
+
+In learner mode (`--mode learner`) the worker computes no gradient: it draws the batch
+from its own seeded stream (the draws the update would have made) and pushes the
+episode with it; the server gathers that batch from its mirror of this buffer and
+computes the update on its newest weights.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.networks import AECNet
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
+from aec_dist.param_server.server import encode_gradient
 from aec_dist.sim.env import BinocularHeadEnv
 
 
@@ -34,7 +40,9 @@ class SimulatorWorker:
         self.env = BinocularHeadEnv(config)
         self.net = AECNet()
         self.agent = Agent(self.net)
-        self.buffer = ReplayBuffer(config.buffer_size, patches=True)
+        self.learner_mode = config.mode == "learner"
+        # in learner mode the buffer only draws batches (the learner gathers them from its mirror)
+        self.buffer = ReplayBuffer(config.buffer_size, patches=not self.learner_mode)
         self.restarts = 0  # as the server counts them: a new process cannot know
         hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker keeps its experience
@@ -60,7 +68,9 @@ class SimulatorWorker:
         if restarted:  # the new server knows nothing of this worker: introduce it (and its restart
             # count), send the buffer
             self._register()
-            self.server.restore_mirror.remote(self.index, **self.buffer.contents())
+            restored = self.server.restore_mirror.remote(self.index, **self.buffer.contents())
+            if self.learner_mode:  # the learner gathers this worker's next batch from it: wait
+                ray.get(restored)
 
     def _settle(self, pending, adopt: bool) -> bool:
         """Wait for the reply of the push in flight; False when the run is over. Only the
@@ -98,7 +108,12 @@ class SimulatorWorker:
                                    reward_scale=cfg.reward_scale, seed=seed)
             self.buffer.add(episode.magno, episode.actions, episode.rewards)
             t1 = time.perf_counter()
-            grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size), cfg.precision)
+            if self.learner_mode:  # the learner computes the update on the batch drawn here
+                grad, metrics, drawn = None, {}, self.buffer.draw(self.rng, cfg.batch_size)
+            else:
+                grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size),
+                                                  cfg.precision)
+                grad, drawn = encode_gradient(grad, cfg.wire), None
             t2 = time.perf_counter()
             if not self._settle(pending, adopt=False):
                 return played
@@ -111,17 +126,18 @@ class SimulatorWorker:
             cpu0 = time.process_time()
             pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,
                                                    magno=episode.magno, actions=episode.actions,
-                                                   rewards=episode.rewards, summary=summary))
+                                                   rewards=episode.rewards, summary=summary, batch=drawn,
+                                                   sent_at=time.time()))
             self._push_cpu_s = time.process_time() - cpu0
             played += 1
 
 
-def create(config: Config, index: int, server_name: str, placement_group, run_id: str):
-    """Worker `index` in bundle `index` of the run's placement group (1 CPU each)."""
+def create(config: Config, index: int, server_name: str, placement_group, bundle: int, run_id: str):
+    """Worker `index` in bundle `bundle` of a placement group of the run (1 CPU each)."""
     from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
     actor_class = ray.remote(SimulatorWorker)
     return actor_class.options(
         name=f"aec-worker-{index}-{run_id}", num_cpus=1, max_restarts=-1, max_task_retries=-1,
-        scheduling_strategy=PlacementGroupSchedulingStrategy(placement_group, placement_group_bundle_index=index),
+        scheduling_strategy=PlacementGroupSchedulingStrategy(placement_group, placement_group_bundle_index=bundle),
     ).remote(config, index, server_name)

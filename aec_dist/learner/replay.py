@@ -51,9 +51,18 @@ class ReplayBuffer:
         batch is full from the first episode on, and once 1000 are stored about 9 % of a
         batch of 200 are repeats. Each distinct transition drawn comes once, with `counts`
         (how often it was drawn; they sum to batch_size): the update weighs it by that."""
+        return self.gather(*self.draw(rng, batch_size))
+
+    def draw(self, rng: np.random.Generator, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """The draws of `sample`: distinct slots (sorted) and how often each was drawn. In
+        learner mode the worker draws (from its own seeded stream) and the learner gathers
+        the same slots from its mirror of the worker's buffer, which holds the same
+        transitions in the same slots."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx, counts = np.unique(rng.integers(0, self.size, size=batch_size), return_counts=True)
+        return np.unique(rng.integers(0, self.size, size=batch_size), return_counts=True)
+
+    def gather(self, idx: np.ndarray, counts: np.ndarray) -> dict[str, np.ndarray]:
         batch = {"magno": self.magno[idx], "actions": self.actions[idx], "rewards": self.rewards[idx],
                  "counts": counts}
         if self.patches is not None:

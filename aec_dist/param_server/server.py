@@ -10,6 +10,12 @@ Concurrency: pushes run one at a time in the "grad" group; status, weights and
 control calls run in the "control" group, so they never queue behind the pushes
 waiting. One lock guards the weights and counters while they change or are copied (a
 status or weights call waits at most for the one Adam step in progress, ~5 ms).
+What does not change the weights (the JSONL record, TensorBoard, the Ray metrics and
+the periodic checkpoint) is done by one writer thread, off the gradient path, in push
+order (`background_writes=False` keeps it inline, for benchmarks.scale's comparison).
+
+Workers: the launcher tells the server how many workers the run has (the default
+staleness bound follows it) and which ones were removed (their next reply says stop).
 
 Restart: Ray restarts the actor after a crash; it then reloads the run's latest
 checkpoint (its version never goes back past it) under a new incarnation.
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import os
+import queue
 import sys
 import threading
 import time
@@ -30,12 +37,12 @@ from typing import Any
 import numpy as np
 import ray
 
-from aec_dist.config import Config
+from aec_dist.config import Config, staleness_bound
 from aec_dist.interfaces import Push, PushReply, Status, WeightsTag
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam
+from aec_dist.learner.update import Adam, compute_gradients
 from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
@@ -50,17 +57,19 @@ DROP_REASONS = ("stale", "nonfinite", "too_large", "restart", "budget", "malform
 
 
 class ParameterServer:
-    def __init__(self, config: Config, run_id: str, resume: str = ""):
+    def __init__(self, config: Config, run_id: str, resume: str = "", background_writes: bool = True,
+                 publish_interval_s: float | None = None):
         import torch
 
-        torch.set_num_threads(1)
+        # the learner computes updates with the workers' thread count; applying Adam needs one
+        torch.set_num_threads(config.torch_threads if config.mode == "learner" else 1)
         self.config, self.run_id = config, run_id
         self.run_dir = Path(config.run_dir)
         self.ckpt_path = self.run_dir / checkpoint.FILE_NAME
         self.incarnation = uuid.uuid4().hex[:8]
         self.started = time.time()
         self._lock = threading.RLock()
-        net = AECNet()
+        self.net = net = AECNet()  # the learner's (learner mode); its layout for checkpoints
         self.layout = net.layout
         self.adam = Adam(net.n_params, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DROP_REASONS},
@@ -82,6 +91,9 @@ class ParameterServer:
         self.stop_requested = False
         self.staleness_hist: collections.Counter[int] = collections.Counter()
         self.workers: dict[int, dict[str, Any]] = {}
+        self.n_workers = config.workers  # the launcher's count (set_workers), for the staleness bound
+        self._counts = [(0, config.workers)]  # (from version, worker count): see bound()
+        self.removed: set[int] = set()
         self.mirrors: dict[int, ReplayBuffer] = {}
         self.recent: collections.deque[dict[str, float]] = collections.deque(maxlen=20)
         self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
@@ -100,8 +112,15 @@ class ParameterServer:
             if config.tensorboard else None)
         self.metrics = RunMetrics(run_id)
         self._published: tuple[int, list] | None = None
+        self.publish_interval_s = publish_interval_s
+        self._published_at, self._put_s = 0.0, 0.0
         self.storage = RunStorage(config.storage) if config.storage else None
         self.syncer = Syncer(self.storage, self.run_dir, config.storage_sync_s) if self.storage else None
+        self._outbox: queue.Queue | None = None
+        if background_writes:
+            self._outbox = queue.Queue()
+            self._writer = threading.Thread(target=self._write_loop, name="aec-server-writer", daemon=True)
+            self._writer.start()
 
     def _checkpoint_to_restore(self, resume: str) -> Path | None:
         """After a crash of this run: its own latest checkpoint; else the --resume one."""
@@ -133,37 +152,60 @@ class ParameterServer:
     # --- the training path ---
     @ray.method(concurrency_group="grad")
     def push(self, push: Push) -> PushReply:
+        """Apply one push (pushes come one at a time: only this method changes the weights).
+        Gradients mode: the worker's gradient. Learner mode: the episode goes into this
+        worker's buffer, then one update on the batch the worker drew, computed here on
+        the newest weights (outside the lock: status and weight calls go on meanwhile)."""
         now = time.time()
+        learner = self.config.mode == "learner"
+        summary = dict(push.summary)
+        if push.sent_at:
+            summary["perf/queue_s"] = max(0.0, now - push.sent_at)  # waiting behind other pushes
         with self._lock:
             worker = self.workers.setdefault(push.worker, {"episodes": 0, "restarts": 0, "node": "", "pid": 0})
             worker["last_heartbeat"] = now
             base = push.base
             reason = "applied"
-            staleness = self.version - base.version
+            # learner mode: the update is computed on the newest weights, so never stale
+            staleness = 0 if learner else self.version - base.version
+            gradient = batch = None
             if self.stop_requested or (self.config.episodes and self.counters["episodes"] >= self.config.episodes):
                 reason = "budget"
             elif base.incarnation != self.incarnation:
                 reason = "restart"
-            elif staleness > self.config.max_staleness:
+            elif learner:
+                summary["perf/acting_lag"] = self.version - base.version  # versions behind, while playing
+                self._mirror(push)  # as the worker's own buffer: with this episode, before the draw
+                if (batch := self._gather(push)) is None:
+                    reason = "malformed"
+            elif staleness > self.bound(base.version):
                 reason = "stale"
-            elif not (isinstance(push.gradient, np.ndarray) and push.gradient.dtype == np.float32
-                      and push.gradient.shape == self.flat.shape):
+            elif (gradient := decode_gradient(push.gradient, self.config.wire, self.flat.shape)) is None:
                 reason = "malformed"
-            elif not np.isfinite(largest := float(np.abs(push.gradient).max())):
-                reason = "nonfinite"
-            elif largest > self.config.max_gradient:
-                reason = "too_large"  # finite, but its square would overflow Adam's state (or nearly)
+        if batch is not None:
+            start = time.perf_counter()
+            self.net.set_flat(self.flat)
+            gradient, losses = compute_gradients(self.net, batch, self.config.precision)
+            summary.update(losses)
+            summary["perf/learner_update_s"] = time.perf_counter() - start
+        with self._lock:
             if reason == "applied":
-                self.adam.step(self.flat, push.gradient)
+                if not np.isfinite(largest := float(np.abs(gradient).max())):
+                    reason = "nonfinite"
+                elif largest > self.config.max_gradient:
+                    reason = "too_large"  # finite, but its square would overflow Adam's state (or nearly)
+            if reason == "applied":
+                self.adam.step(self.flat, gradient)
                 self.version += 1
                 self.counters["updates_applied"] += 1
                 self.counters["episodes"] += 1
                 self.staleness_hist[staleness] += 1
                 worker["episodes"] += 1
                 worker["last_staleness"] = staleness
-                self._mirror(push)
-                self.recent.append(push.summary)
-                self._block.append({"step": self.counters["episodes"], **push.summary})
+                if not learner and push.worker not in self.removed:  # a removed worker's buffer is never read
+                    self._mirror(push)
+                self.recent.append(summary)
+                self._block.append({"step": self.counters["episodes"], **summary})
                 if len(self._block) == LOSS_BLOCK:
                     self.history["losses"].append(_block_mean(self._block))
                     self._block = []
@@ -171,34 +213,132 @@ class ParameterServer:
             else:
                 self.counters[f"dropped_{reason}"] += 1
             rates = self._throughput(now)
-        record = {**push.summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
-                  "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
+            version, episodes, n_workers, bound = self.version, self.counters["episodes"], self.n_workers, self.bound()
+            removed = push.worker in self.removed
+        record = {**summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
+                  "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
-        self.log.write(record, self.counters["episodes"])
-        if self.tensorboard is not None:
-            self.tensorboard.write(record, self.counters["episodes"])
-        self.metrics.on_push(push.worker, reason, staleness, self.version, push.summary, rates)
-        if reason == "applied" and self.version % self.config.checkpoint_every == 0:
-            self._save()
-        tag, ref = self.latest()
-        done = self.stop_requested or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes)
+        save = reason == "applied" and version % self.config.checkpoint_every == 0
+        self._emit(("push", record, episodes, (push.worker, reason, staleness, version, summary, rates,
+                                                         n_workers, bound), save))
+        if self.config.max_staleness == 0:  # the synchronous worker adopts the reply's weights
+            tag, ref = self.latest()
+        else:  # the others ask for the newest at the top of their loop: no ray.put here
+            tag, ref = WeightsTag(self.incarnation, version), []
+        done = (self.stop_requested or removed
+                or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes))
         return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done)
+
+    def bound(self, base_version: int | None = None) -> int:
+        """The staleness bound in force (it follows the worker count with the default -1);
+        for a gradient computed on `base_version`, the one of the most workers the run had
+        since then (a gradient whose cycle began with 10 workers is as stale as theirs, even
+        if the run has shrunk to 1 since)."""
+        n = self.n_workers
+        if base_version is not None:
+            before = [c for v, c in self._counts if v <= base_version]
+            n = max([c for v, c in self._counts if v > base_version] + before[-1:] + [n])
+        return staleness_bound(self.config.max_staleness, n)
+
+    # --- the writer (off the gradient path) ---
+    def _emit(self, item: tuple) -> None:
+        if self._outbox is None:
+            self._write(item)
+        else:
+            self._outbox.put(item)
+
+    def _write(self, item: tuple) -> None:
+        kind, record, step, metrics_args, save = item
+        self.log.write(record, step)
+        if kind == "push":
+            if self.tensorboard is not None:
+                self.tensorboard.write(record, step)
+            self.metrics.on_push(*metrics_args)
+        else:
+            if self.tensorboard is not None:
+                self.tensorboard.write_through(record, step)
+            self.metrics.on_test(metrics_args)
+        if save:
+            self._save()
+
+    def _write_loop(self) -> None:
+        while (item := self._outbox.get()) is not None:
+            if isinstance(item, threading.Event):  # a _drain() marker: everything before it is written
+                item.set()
+                continue
+            try:
+                self._write(item)
+            except Exception as e:  # noqa: BLE001 - a failed write must not stop the ones after it
+                print(f"parameter server: writing a record failed: {type(e).__name__}: {e}", file=sys.stderr,
+                      flush=True)
+
+    def _drain(self, timeout: float = 60.0) -> None:
+        """Wait until every record queued so far is written (not those queued meanwhile)."""
+        if self._outbox is not None:
+            marker = threading.Event()
+            self._outbox.put(marker)
+            marker.wait(timeout)
+
+    @ray.method(concurrency_group="control")
+    def backlog(self) -> int:
+        """Records and saves queued for the writer thread."""
+        return self._outbox.qsize() if self._outbox is not None else 0
+
+    @ray.method(concurrency_group="control")
+    def set_workers(self, count: int, removed: list[int]) -> None:
+        """The launcher's worker count (the default staleness bound follows it) and the
+        workers it removed: each one's next reply says stop, after its push is handled."""
+        with self._lock:
+            self.n_workers = count
+            self._counts = [*self._counts[-99:], (self.version, count)]
+            self.removed = set(removed)
+            for i in removed:
+                self.mirrors.pop(i, None)  # 24.6 MB each, never read again
+                if i in self.workers:
+                    self.workers[i]["state"] = "removed"
 
     def _mirror(self, push: Push) -> None:
         if push.worker not in self.mirrors:
-            self.mirrors[push.worker] = ReplayBuffer(self.config.buffer_size)
+            self.mirrors[push.worker] = self._buffer()
         self.mirrors[push.worker].add(push.magno, push.actions, push.rewards)
+
+    def _buffer(self) -> ReplayBuffer:
+        """A worker's mirror; in learner mode the learner's buffer, so with its patches cut."""
+        return ReplayBuffer(self.config.buffer_size, patches=self.config.mode == "learner")
+
+    def _gather(self, push: Push) -> dict[str, np.ndarray] | None:
+        """Learner mode: the batch the worker drew, from its mirror (None if it is not a
+        valid draw: slots outside the buffer, counts not summing to the batch size)."""
+        buffer = self.mirrors.get(push.worker)
+        try:
+            slots, counts = (np.asarray(a) for a in push.batch)
+        except (TypeError, ValueError):
+            return None
+        if (buffer is None or slots.ndim != 1 or slots.shape != counts.shape or slots.dtype.kind not in "iu"
+                or counts.dtype.kind not in "iu" or not len(slots) or slots.min() < 0 or slots.max() >= len(buffer)
+                or int(counts.sum()) != self.config.batch_size or counts.min() < 1):
+            return None
+        return buffer.gather(slots, counts)
 
     # --- weights and control ---
     @ray.method(concurrency_group="control")
     def latest(self) -> tuple[WeightsTag, list]:
-        """The newest weights: one ray.put per version, shared by everyone who asks."""
+        """The newest weights: one ray.put per version, shared by everyone who asks. When
+        versions come faster than a put takes (~2 ms; many workers), a version is published
+        only once the previous publish is older than `publish_interval_s` (default: as long
+        as the last put took), so publishing takes at most about half of the server's time;
+        the tag is the published version, so staleness is still counted exactly. The
+        synchronous mode (max_staleness 0) publishes every version."""
         with self._lock:
             version = self.version
-            if self._published is None or self._published[0] != version:
+            now = time.perf_counter()
+            interval = self._put_s if self.publish_interval_s is None else self.publish_interval_s
+            due = self.config.max_staleness == 0 or now - self._published_at >= interval
+            if self._published is None or (self._published[0] != version and due):
                 # (put serialises a copy at once, under the lock: no copy of our own is needed)
                 self._published = (version, [ray.put(Weights(version=version, flat=self.flat))])
-            return WeightsTag(self.incarnation, version), self._published[1]
+                self._published_at, self._put_s = now, time.perf_counter() - now
+            return WeightsTag(self.incarnation, self._published[0]), self._published[1]
 
     @ray.method(concurrency_group="control")
     def register(self, worker: int, node: str, pid: int, restarts: int = 0) -> dict[str, Any]:
@@ -217,7 +357,7 @@ class ParameterServer:
     @ray.method(concurrency_group="control")
     def restore_mirror(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """A worker re-uploading its buffer after this server restarted (mirrors are not checkpointed)."""
-        buf = ReplayBuffer(self.config.buffer_size)
+        buf = self._buffer()
         buf.add(magno, actions, rewards)
         with self._lock:
             self.mirrors[worker] = buf
@@ -230,13 +370,11 @@ class ParameterServer:
                        "perf/eval_s": result.get("seconds", 0.0)})
         with self._lock:
             self.history["tests"].append({"step": result["episode"], **values})
-        self.metrics.on_test(result)
-        self.log.write(values, result["episode"])
-        if self.tensorboard is not None:
-            self.tensorboard.write_through(values, result["episode"])
+        self._emit(("test", values, result["episode"], result, False))
 
     @ray.method(concurrency_group="control")
     def save_checkpoint(self) -> dict:
+        self._drain()  # the log holds every record up to the checkpoint's step
         return self._save()
 
     def _save(self) -> dict:
@@ -272,7 +410,7 @@ class ParameterServer:
         with self._lock:  # a consistent copy; the pushes change these dicts
             hist = dict(sorted(self.staleness_hist.items()))
             recent = list(self.recent)
-            counters, version = dict(self.counters), self.version
+            counters, version, n_workers = dict(self.counters), self.version, self.n_workers
             worker_copies = {i: dict(w) for i, w in self.workers.items()}
             last_test = dict(self.history["tests"][-1]) if self.history["tests"] else None
             throughput = self._throughput(now)
@@ -282,7 +420,8 @@ class ParameterServer:
         workers = {}
         for i, w in sorted(worker_copies.items()):
             age = now - w.get("last_heartbeat", now)
-            workers[i] = {**w, "state": "lost" if age > HEARTBEAT_LOST_S else w.get("state", "running"),
+            state = w.get("state", "running")
+            workers[i] = {**w, "state": "lost" if age > HEARTBEAT_LOST_S and state != "removed" else state,
                           "heartbeat_age_s": age}
         done = bool(self.config.episodes and counters["episodes"] >= self.config.episodes)
         return {
@@ -290,8 +429,11 @@ class ParameterServer:
             "state": "done" if done else "stopping" if self.stop_requested else "running",
             "version": version, "counters": counters, "episodes_target": self.config.episodes,
             "staleness": {"histogram": hist, "mean": sum(k * v for k, v in hist.items()) / total if total else 0.0,
-                          "max": max(hist) if hist else 0, "bound": self.config.max_staleness},
-            "throughput": throughput, "latest": latest, "workers": workers,
+                          "max": max(hist) if hist else 0, "bound": self.bound()},
+            "throughput": throughput, "latest": latest, "workers": workers, "workers_target": n_workers,
+            "writer_backlog": self._outbox.qsize() if self._outbox is not None else 0,
+            # Little's law: pushes waiting = their mean wait x the rate they are taken at
+            "push_backlog": latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"], "mode": self.config.mode,
             "tests": last_test,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
             "started": self.started,
@@ -317,11 +459,36 @@ class ParameterServer:
 
     @ray.method(concurrency_group="control")
     def close(self) -> None:
+        if self._outbox is not None:
+            self._outbox.put(None)
+            self._writer.join(timeout=60)
         self.log.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
         if self.syncer is not None:
             self.syncer.stop()  # a last copy, with everything closed and flushed
+
+
+def decode_gradient(gradient: Any, wire: str, shape: tuple) -> np.ndarray | None:
+    """A push's gradient as float32, or None if it is not what the wire format says:
+    "fp32": float32 of the network's size; "bf16": uint16 bfloat16 bit patterns (the top
+    half of each float32, see encode_gradient)."""
+    dtype = np.float32 if wire == "fp32" else np.uint16
+    if not (isinstance(gradient, np.ndarray) and gradient.dtype == dtype and gradient.shape == shape):
+        return None
+    if wire == "fp32":
+        return gradient
+    return (gradient.astype(np.uint32) << 16).view(np.float32)
+
+
+def encode_gradient(gradient: np.ndarray, wire: str) -> np.ndarray:
+    """A worker's float32 gradient for the wire: unchanged, or rounded to bfloat16 (to
+    nearest even, by torch) and sent as its uint16 bit patterns: 2.3 MB instead of 4.5."""
+    if wire == "fp32":
+        return gradient
+    import torch
+
+    return torch.from_numpy(gradient).to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
 
 
 def actor_name(run_id: str) -> str:
@@ -338,9 +505,15 @@ def _restarted_by_ray() -> bool:
         return bool(context.was_current_actor_reconstructed)
 
 
-def create(config: Config, run_id: str, resume: str, node_id: str):
+def learner_cpus(config: Config) -> int:
+    return config.torch_threads if config.mode == "learner" else 0
+
+
+def create(config: Config, run_id: str, resume: str, node_id: str, background_writes: bool = True,
+           publish_interval_s: float | None = None):
     """The named, restartable actor, pinned to the launcher's node (where the run
-    directory is), with no CPU reserved: applying Adam is a few ms per update.
+    directory is), with no CPU reserved in gradients mode (applying Adam is a few ms per
+    update) and `torch_threads` CPUs in learner mode (it computes every update).
     The pin is hard: Ray ignores a soft affinity for an actor that asks for no resources
     and picks a random node (ray-project/ray#25360); if the launcher's node dies, the
     launcher dies with it anyway."""
@@ -348,9 +521,9 @@ def create(config: Config, run_id: str, resume: str, node_id: str):
 
     actor_class = ray.remote(concurrency_groups={"grad": 1, "control": 4})(ParameterServer)
     return actor_class.options(
-        name=actor_name(run_id), num_cpus=0, max_restarts=-1, max_task_retries=-1,
+        name=actor_name(run_id), num_cpus=learner_cpus(config), max_restarts=-1, max_task_retries=-1,
         scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=False),
-    ).remote(config, run_id, resume)
+    ).remote(config, run_id, resume, background_writes, publish_interval_s)
 
 
 def _block_mean(records: list[dict]) -> dict[str, float]:

@@ -59,6 +59,11 @@ class StatusServiceStub:
                 request_serializer=aec__dist_dot_v1_dot_status__pb2.StopRunRequest.SerializeToString,
                 response_deserializer=aec__dist_dot_v1_dot_status__pb2.StopRunResponse.FromString,
                 _registered_method=True)
+        self.ResizeWorkers = channel.unary_unary(
+                '/aec_dist.v1.StatusService/ResizeWorkers',
+                request_serializer=aec__dist_dot_v1_dot_status__pb2.ResizeWorkersRequest.SerializeToString,
+                response_deserializer=aec__dist_dot_v1_dot_status__pb2.ResizeWorkersResponse.FromString,
+                _registered_method=True)
 
 
 class StatusServiceServicer:
@@ -99,6 +104,14 @@ class StatusServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ResizeWorkers(self, request, context):
+        """Add or remove workers while the run trains (needs the token). New workers take new
+        indices; removed ones (the newest) stop after their push in flight is handled.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_StatusServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -126,6 +139,11 @@ def add_StatusServiceServicer_to_server(servicer, server):
                     servicer.StopRun,
                     request_deserializer=aec__dist_dot_v1_dot_status__pb2.StopRunRequest.FromString,
                     response_serializer=aec__dist_dot_v1_dot_status__pb2.StopRunResponse.SerializeToString,
+            ),
+            'ResizeWorkers': grpc.unary_unary_rpc_method_handler(
+                    servicer.ResizeWorkers,
+                    request_deserializer=aec__dist_dot_v1_dot_status__pb2.ResizeWorkersRequest.FromString,
+                    response_serializer=aec__dist_dot_v1_dot_status__pb2.ResizeWorkersResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -263,6 +281,33 @@ class StatusService:
             '/aec_dist.v1.StatusService/StopRun',
             aec__dist_dot_v1_dot_status__pb2.StopRunRequest.SerializeToString,
             aec__dist_dot_v1_dot_status__pb2.StopRunResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ResizeWorkers(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/aec_dist.v1.StatusService/ResizeWorkers',
+            aec__dist_dot_v1_dot_status__pb2.ResizeWorkersRequest.SerializeToString,
+            aec__dist_dot_v1_dot_status__pb2.ResizeWorkersResponse.FromString,
             options,
             channel_credentials,
             insecure,

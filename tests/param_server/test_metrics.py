@@ -32,7 +32,7 @@ class Recorder:
 
     def push(self):
         self.metrics.on_push(0, "applied", 1, 5, {"losses/ae_parvo": 0.01, "errors/train_pan": 1.0},
-                             {"episodes_per_s": 8.0, "updates_per_s": 8.0})
+                             {"episodes_per_s": 8.0, "updates_per_s": 8.0}, 2, 12)
 
 
 def scrape() -> str:

@@ -26,7 +26,7 @@ def local_ray():
 def server(local_ray, tmp_path):
     config = Config(run_dir=str(tmp_path / "run"), max_staleness=2, buffer_size=100, batch_size=10,
                     checkpoint_every=1000, tensorboard=False)
-    actor = ps.create(config, "testrun", "", ray.get_runtime_context().get_node_id())
+    actor = ps.create(config, "testrun", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
     yield actor, config
     ray.kill(actor, no_restart=True)
 
@@ -48,7 +48,8 @@ def test_apply_stale_nonfinite_and_restart(server):
     before = ray.get(ref[0]).flat.copy()
     reply = push(actor, tag)
     assert reply.applied and reply.latest.version == 1
-    after = ray.get(reply.weights_ref[0])
+    assert reply.weights_ref == []  # asynchronous workers fetch the newest themselves: no put per push
+    after = ray.get(ray.get(actor.latest.remote())[1][0])
     assert after.version == 1 and not np.array_equal(after.flat, before)
     for _ in range(3):  # versions 2, 3, 4, all computed on version 0: staleness 1, 2, then 3 > 2
         reply = push(actor, tag)
@@ -57,7 +58,6 @@ def test_apply_stale_nonfinite_and_restart(server):
     bad[123] = np.nan
     reply = push(actor, reply.latest, bad)
     assert (reply.applied, reply.reason, reply.latest.version) == (False, "nonfinite", 3)
-    np.testing.assert_array_equal(ray.get(reply.weights_ref[0]).flat, ray.get(ray.get(actor.latest.remote())[1][0]).flat)
     reply = push(actor, WeightsTag("other", 3))
     assert reply.reason == "restart"
     reply = push(actor, reply.latest, np.zeros(10, np.float32))
@@ -74,9 +74,28 @@ def test_weights_are_published_once_per_version(server):
     actor, _ = server
     (t1, r1), (t2, r2) = ray.get([actor.latest.remote(), actor.latest.remote()])
     assert t1 == t2 and r1[0] == r2[0]  # the same object for everyone
-    reply = push(actor, t1)
-    t3, r3 = ray.get(actor.latest.remote())
-    assert t3.version == 1 and r3[0] == reply.weights_ref[0] and r3[0] != r1[0]
+    push(actor, t1)
+    (t3, r3), (t4, r4) = ray.get([actor.latest.remote(), actor.latest.remote()])
+    assert t3.version == 1 and r3[0] == r4[0] and r3[0] != r1[0]
+
+
+def test_versions_faster_than_a_put_are_published_at_intervals(local_ray, tmp_path):
+    config = Config(run_dir=str(tmp_path / "run"), buffer_size=100, batch_size=10, tensorboard=False)
+    actor = ps.create(config, "throttled", "", ray.get_runtime_context().get_node_id(), publish_interval_s=3.0)
+    try:
+        t0, r0 = ray.get(actor.latest.remote())
+        push(actor, t0)
+        push(actor, t0)
+        t1, r1 = ray.get(actor.latest.remote())  # within 3 s of the last publish: the published one
+        assert (t1.version, r1[0]) == (0, r0[0])
+        reply = push(actor, t1)  # its staleness is counted against the server's version (2)
+        assert reply.applied and reply.latest.version == 3
+        assert ray.get(actor.status.remote())["staleness"]["histogram"] == {0: 1, 1: 1, 2: 1}
+        time.sleep(3.1)
+        t2, r2 = ray.get(actor.latest.remote())
+        assert t2.version == 3 and ray.get(r2[0]).version == 3
+    finally:
+        ray.kill(actor, no_restart=True)
 
 
 def test_status_does_not_queue_behind_updates(server):
