@@ -56,6 +56,8 @@ class Config:
     """Iterations per episode."""
     texture_size: int = 1024
     """Side of the square screen texture in texels (well above the pixel footprint, see simulator docs)."""
+    perturb: str = ""
+    """Perturbations "EPISODE:field=value,...;..." (e.g. "5000:vergence_gain=1.5,right_blur=1"): see sim/perturb.py."""
 
     # --- learning (SPEC §6-§7) ---
     reward: Literal["new", "old"] = "new"
@@ -138,8 +140,6 @@ class Config:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.max_staleness < -1:
             raise ConfigError(f"max_staleness must be >= 0, or -1 for 3*workers+8; got {self.max_staleness}")
-        if self.mode == "gradients":  # in learner mode no gradient is ever stale
-            check_staleness_bound(self.max_staleness, self.workers)
         if self.screen_distance_max < self.screen_distance_min:
             raise ConfigError(
                 f"screen_distance_max ({self.screen_distance_max}) must be >= "
@@ -155,6 +155,12 @@ class Config:
         if self.batch_size > self.buffer_size:
             raise ConfigError(
                 f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
+        from aec_dist.sim.perturb import PerturbationError, Schedule  # here: sim imports this module
+
+        try:
+            Schedule(self.perturb)
+        except PerturbationError as e:
+            raise ConfigError(f"perturb: {e}") from None
         host, sep, port = self.grpc_address.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
             raise ConfigError(f"grpc_address must be host:port, got {self.grpc_address!r}")

@@ -97,16 +97,21 @@ def training_curves(run_dirs: list[Path]) -> dict:
         tests = [r for r in records if "errors/test_pan" in r]
         block = 100
         curve = {"run": str(run_dir), "seed": config.get("seed"),
+                 "perturbations": [(r["step"], r["perturbation/text"]) for r in records if "perturbation/text" in r],
                  "train_episode": [train[min(i + block, len(train)) - 1]["step"] for i in range(0, len(train), block)],
                  "test_episode": [r["step"] for r in tests]}
         for j in JOINTS:
             curve[f"train_{j}"] = [float(np.mean([r[f"errors/train_{j}"] for r in train[i:i + block]]))
                                    for i in range(0, len(train), block)]
             curve[f"test_{j}"] = [r[f"errors/test_{j}"] for r in tests]
+        curve["recovery"] = [recovery(tests, step, text, next_step)
+                             for (step, text), next_step in zip(curve["perturbations"],
+                                                                [s for s, _ in curve["perturbations"][1:]] + [None])]
         groups.setdefault(str(config.get("reward", "?")), []).append(curve)
     out = {}
     for reward, curves in groups.items():
-        summary: dict = {"runs": curves}
+        summary: dict = {"runs": curves,
+                         "perturbations": sorted({tuple(p) for c in curves for p in c["perturbations"]})}
         for kind in ("train", "test"):
             n = min(len(c[f"{kind}_episode"]) for c in curves)
             summary[f"{kind}_episode"] = curves[0][f"{kind}_episode"][:n]
@@ -117,6 +122,22 @@ def training_curves(run_dirs: list[Path]) -> dict:
         summary["episodes_to_subpixel"] = _episodes_to_subpixel(summary)
         out[reward] = summary
     return out
+
+
+def recovery(tests: list[dict], step: int, text: str, until: int | None) -> dict:
+    """Around a --perturb change at `step`: the last test error before it, the episodes
+    after it until every joint's test error stays below 1 (None: not within the run, or
+    before the next change), and the last test error before the next change."""
+    before = [r for r in tests if r["step"] < step]
+    after = [r for r in tests if r["step"] >= step and (until is None or r["step"] < until)]
+    below = None
+    for i, r in enumerate(after):
+        if all(all(t[f"errors/test_{j}"] < 1 for j in JOINTS) for t in after[i:]):
+            below = r["step"] - step
+            break
+    pick = lambda r: {j: r[f"errors/test_{j}"] for j in JOINTS} if r else None  # noqa: E731
+    return {"step": step, "perturbation": text, "before": pick(before[-1] if before else None),
+            "episodes_to_stay_below_1": below, "last": pick(after[-1] if after else None)}
 
 
 def _joint_limit_note(behaviour: dict) -> str:
@@ -245,6 +266,11 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
                     ax.fill_between(x, np.maximum(m - s, 1e-3), m + s, alpha=0.2)
                     ax.set_yscale("log")
                     ax.axhline(1.0, color="k", lw=0.6, ls="--")
+                    for step, text in c["perturbations"]:  # --perturb changes, marked where they took effect
+                        ax.axvline(step, color="tab:red", lw=0.8, ls=":")
+                        if row == 0:
+                            ax.annotate(text, (step, 1), xycoords=("data", "axes fraction"), fontsize=6,
+                                        color="tab:red", rotation=90, va="top", ha="right")
                     ax.set_ylabel(f"{j} {'end-of-episode error (eps-greedy)' if kind == 'train' else 'test error'}"
                                   f"\n({UNITS[j]})", fontsize=8)
         for ax in axes[1]:
@@ -252,7 +278,8 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
         axes[0, 0].legend(fontsize=8)
         _save(fig, out / "training_curves.png", figures,
               "Training: top, the absolute error at the end of each episode under epsilon-greedy (means over 100 "
-              "episodes); bottom, the SPEC 9 test error; mean and spread over runs of each reward.")
+              "episodes); bottom, the SPEC 9 test error; mean and spread over runs of each reward. Dotted red "
+              "lines: --perturb changes of the head, at the episode they took effect.")
     return figures
 
 
@@ -347,6 +374,10 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
     return figures
 
 
+def _or(value, text: str):
+    return text if value is None else value
+
+
 def write_index(out: Path, figures: dict[str, str], results: dict, curves: dict, source: str) -> None:
     test = results["test_error"]
     rows = "".join(f"<tr><td>{j}</td><td>{test[j]:.3f} {UNITS[j]}</td></tr>" for j in JOINTS)
@@ -355,13 +386,22 @@ def write_index(out: Path, figures: dict[str, str], results: dict, curves: dict,
         for r, c in curves.items())
     body = "".join(f'<figure><img src="{name}" width="100%"><figcaption>{html.escape(caption)}</figcaption></figure>'
                    for name, caption in figures.items())
+    fmt = lambda e: " / ".join(f"{e[j]:.2f}" for j in JOINTS) if e else "-"  # noqa: E731
+    recoveries = "".join(
+        f"<tr><td>{html.escape(str(run['seed']))}</td><td>{r['step']}</td><td>{html.escape(r['perturbation'])}</td>"
+        f"<td>{fmt(r['before'])}</td><td>{_or(r['episodes_to_stay_below_1'], 'not within the run')}</td>"
+        f"<td>{fmt(r['last'])}</td></tr>"
+        for c in curves.values() for run in c["runs"] for r in run.get("recovery", []))
     (out / "index.html").write_text(
         f"<!doctype html><html><head><meta charset='utf-8'><title>aec_dist evaluation</title></head><body>"
         f"<h1>aec_dist evaluation</h1><p>{html.escape(source)}; {test['n_stimuli']} test stimuli at "
         f"{test['distance']} m.</p><h2>Test error (after {test['iterations']} greedy iterations from "
         f"errors -4, -2, 2, 4)</h2><table>{rows}</table>"
         + (f"<h2>Episodes to sub-pixel (first test from which all later ones are &lt; 1)</h2><ul>{sub}</ul>"
-           if curves else "") + f"{body}</body></html>\n")
+           if curves else "")
+        + ("<h2>Recovery after each perturbation (test error pan / tilt / vergence)</h2><table><tr><th>seed</th>"
+           "<th>episode</th><th>change</th><th>before</th><th>episodes until it stays &lt; 1</th><th>last</th></tr>"
+           f"{recoveries}</table>" if recoveries else "") + f"{body}</body></html>\n")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -61,6 +61,8 @@ class PushReply:
     stop: bool
     """Leave the loop: the run is over (episode budget reached, stop requested) or this
     worker was removed by a resize."""
+    perturbation: int = -1
+    """The index of the --perturb change in force at the server's episode count (-1: none)."""
 
 
 class WeightSource(Protocol):

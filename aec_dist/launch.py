@@ -92,6 +92,8 @@ class WorkerSlot:
 def check_inputs(config: Config) -> None:
     """Everything that can be checked before touching Ray, so bad input fails fast."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
+    if config.mode == "gradients":  # (at launch, not in Config: an old checkpoint's config stays readable)
+        check_staleness_bound(config.max_staleness, config.workers)  # in learner mode nothing is ever stale
     if config.storage:
         RunStorage(config.storage).check()  # raises StorageError
     own = Path(config.run_dir) / checkpoint.FILE_NAME
@@ -165,6 +167,8 @@ class Launcher:
         self.free_bundles: list[int] = []  # of the start-up placement group, from removed workers
         self.removed: list[int] = []
         self._slots_lock = threading.RLock()  # the gRPC thread resizes while the main thread polls
+        self._resize_lock = threading.Lock()
+        self._perturbation_seen = -1
         self._told = ""  # the server incarnation last told the worker count
 
     # --- start ---
@@ -232,19 +236,26 @@ class Launcher:
         """Add or remove workers while the run trains. New workers take new indices (so
         their own seed streams); removed ones are the newest, each stopping after its
         push in flight is handled (its next reply says stop). Raises ResizeError."""
-        import ray
-
         if not 1 <= count <= MAX_WORKERS:
             raise ResizeError(f"workers must be in [1, {MAX_WORKERS}], got {count}")
         if self.server is None or self.run.status.get("state") not in ("running", None):
             raise ResizeError("the run is not training (starting, or stopping)")
         try:
-            check_staleness_bound(self.config.max_staleness, count)
+            if self.config.mode == "gradients":
+                check_staleness_bound(self.config.max_staleness, count)
         except ConfigError as e:
             raise ResizeError(str(e)) from None
+        with self._resize_lock:  # one resize at a time; polls go on while it waits for CPUs
+            return self._resize(count)
+
+    def _resize(self, count: int) -> dict:
+        import ray
+
         with self._slots_lock:
             active = sorted(i for i, s in self.slots.items() if s.removing_since is None)
-            before, added, removed = len(active), [], []
+        before, added, removed = len(active), [], []
+        reserved = self._reserve(count - before) if count > before else []  # all or nothing, before any starts
+        with self._slots_lock:
             if count < before:
                 removed = active[count - before:][::-1]
                 for i in removed:
@@ -253,13 +264,11 @@ class Launcher:
                 # the removed ones push once more: the bound comes down when they are gone
                 ray.get(self.server.set_workers.remote(len(self.slots), self.removed), timeout=STATUS_TIMEOUT_S)
             elif count > before:
-                needed = count - before
-                reserved = self._reserve(needed)  # all or nothing, before any worker starts
                 # the bound grows first, so the new workers' first pushes are not dropped as stale
-                ray.get(self.server.set_workers.remote(len(self.slots) + needed, self.removed),
+                ray.get(self.server.set_workers.remote(len(self.slots) + len(reserved), self.removed),
                         timeout=STATUS_TIMEOUT_S)
                 next_index = max([*self.slots, *self.removed, -1]) + 1
-                for index, (group, bundle, own) in zip(range(next_index, next_index + needed), reserved):
+                for index, (group, bundle, own) in zip(range(next_index, next_index + len(reserved)), reserved):
                     self._add_worker(index, group, bundle, own_group=own)
                     added.append(index)
         text = f"resize: {before} -> {count} workers" + (f", added {added}" if added else "") + (
@@ -277,11 +286,15 @@ class Launcher:
         import ray
         from ray.util.placement_group import placement_group, remove_placement_group
 
-        reused = self.free_bundles[:needed]
+        with self._slots_lock:
+            reused = self.free_bundles[:needed]
+            del self.free_bundles[:len(reused)]
         fresh = needed - len(reused)
         free = ray.available_resources().get("CPU", 0)
         total = ray.cluster_resources().get("CPU", 0)
         if fresh > free and not self.config.wait_for_nodes:
+            with self._slots_lock:
+                self.free_bundles[:0] = reused
             raise ResizeError(f"no CPU for {fresh} more workers: {free:g} of {total:g} CPUs are free (each worker "
                               f"needs 1; on an autoscaling cluster launch with --wait-for-nodes)")
         groups = [placement_group([{"CPU": 1}]) for _ in range(fresh)]
@@ -289,10 +302,11 @@ class Launcher:
         if not all(g.wait(timeout_seconds=max(0.0, deadline - time.time())) for g in groups):
             for g in groups:
                 remove_placement_group(g)
+            with self._slots_lock:
+                self.free_bundles[:0] = reused
             raise ResizeError(f"no CPU for {fresh} more workers within {self.config.placement_timeout_s:.0f} s "
                               f"({ray.available_resources().get('CPU', 0):g} of "
                               f"{ray.cluster_resources().get('CPU', 0):g} CPUs free)")
-        del self.free_bundles[:len(reused)]
         return [(self.placement_group, b, False) for b in reused] + [(g, 0, True) for g in groups]
 
     def _retire_finished(self) -> None:
@@ -307,7 +321,10 @@ class Launcher:
                 done = bool(ray.wait([slot.run_ref], timeout=0)[0])
                 if not done and time.time() - slot.removing_since < REMOVE_TIMEOUT_S:
                     continue
-                played = ray.get(slot.run_ref) if done else None
+                try:
+                    played = ray.get(slot.run_ref) if done else None
+                except ray.exceptions.RayError as e:  # it failed on its way out: it is removed all the same
+                    played = f"failed: {type(e).__name__}"
                 ray.kill(slot.actor, no_restart=True)
                 if slot.own_group:
                     remove_placement_group(slot.placement_group)
@@ -328,6 +345,11 @@ class Launcher:
         status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S)
         self._report_health(status)
         self.run.set(status=status, status_time=time.time())
+        p = status["perturbation"]
+        if p["index"] != self._perturbation_seen:
+            if p["index"] >= 0:
+                print(f"perturbation from episode {p['since']}: {p['text']}", flush=True)
+            self._perturbation_seen = p["index"]
         self._retire_finished()
         with self._slots_lock:
             target = len(self.slots)  # the ones being removed still push
@@ -503,7 +525,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_inputs(config)  # before absolute_paths, so errors name the paths as the user typed them
         lock = RunDirLock(config.run_dir)
-    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError) as e:
+    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if is_uri(config.resume):  # the run directory is ours now: fetch the run into it
@@ -568,7 +590,9 @@ def _run(config: Config) -> int:
         launcher.start()
         run.set(state="running")
         status = run.status
-        print(f"run {launcher.run_id}: {config.workers} workers, run dir {config.run_dir}, gradients in "
+        where = ("workers compute gradients" if config.mode == "gradients" else
+                 f"learner mode: the parameter server computes every update on {config.torch_threads} CPU(s)")
+        print(f"run {launcher.run_id}: {config.workers} workers ({where}), run dir {config.run_dir}, gradients in "
               f"{resolve_precision(config.precision)} (--precision {config.precision}, as resolved on this CPU)"
               + (f", resumed from {status['restored_from']} at version {status['version']}"
                  if status.get("restored_from") else "")

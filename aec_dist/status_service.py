@@ -88,6 +88,8 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.server_node_id, msg.server_pid = snap.get("node", ""), snap.get("pid", 0)
     msg.workers_target, msg.writer_backlog = snap.get("workers_target", 0), snap.get("writer_backlog", 0)
     msg.push_backlog, msg.mode = snap.get("push_backlog", 0.0), snap.get("mode", "")
+    if "perturbation" in snap:
+        msg.perturbation, msg.perturbation_since = snap["perturbation"]["text"], snap["perturbation"]["since"]
     for index, w in sorted(snap["workers"].items()):
         msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
                         episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),

@@ -5,7 +5,16 @@ import json
 
 import pytest
 
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs, staleness_bound, staleness_warning
+from aec_dist.config import (
+    Config,
+    ConfigError,
+    build_parser,
+    check_staleness_bound,
+    config_from_args,
+    field_docs,
+    staleness_bound,
+    staleness_warning,
+)
 
 
 def parse(argv):
@@ -98,11 +107,12 @@ def test_the_default_staleness_bound_follows_the_workers():
 
 @pytest.mark.parametrize("workers, bound, refused", [(2, 0, True), (12, 8, True), (12, 11, False), (1, 0, False)])
 def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
-    if refused:
+    config = Config(workers=workers, max_staleness=bound)  # a checkpoint's config stays readable
+    if refused:  # the launch refuses it (launch.check_inputs)
         with pytest.raises(ConfigError, match="would drop most gradients"):
-            Config(workers=workers, max_staleness=bound)
+            check_staleness_bound(config.max_staleness, config.workers)
     else:
-        Config(workers=workers, max_staleness=bound)
+        check_staleness_bound(config.max_staleness, config.workers)
     with pytest.raises(ConfigError, match="max_staleness must be >= 0, or -1"):
         Config(max_staleness=-2)
 

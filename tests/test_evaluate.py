@@ -107,3 +107,26 @@ def test_a_recorded_episode_is_the_simulator_s_views_and_errors(env):
     episode = evaluate.record_episode(env, Agent(AECNet()), "vergence", 4.0, iterations=3, distance=2.0)
     assert episode["frames"].shape == (4, 32, 64, 3) and episode["errors"].shape == (4, 3)
     assert episode["errors"][0, 2] == pytest.approx(4.0) and episode["errors"][0, :2].tolist() == [0.0, 0.0]
+
+
+def test_the_report_measures_the_recovery_after_each_perturbation(tmp_path):
+    """The training curves pick the --perturb marks out of a run's log, and say for each
+    change the test error before it, how long until it stays below 1, and the last one."""
+    run = tmp_path / "perturbed"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"config": {"seed": 4, "reward": "new"}}))
+    logger = JsonlLogger(run / "metrics.jsonl")
+    tests = {100: 0.5, 200: 3.0, 300: 0.9, 400: 1.2, 500: 0.8, 600: 0.7, 700: 2.0, 800: 1.5}
+    for step in range(1, 801):
+        logger.write({"applied": True, **{f"errors/train_{j}": 1.0 for j in ("pan", "tilt", "vergence")}}, step)
+        if step in (150, 650):
+            logger.write({"perturbation/index": 0 if step == 150 else 1,
+                          "perturbation/text": "vergence_gain=1.5" if step == 150 else "right_blur=1"}, step)
+        if step in tests:
+            logger.write({"errors/test_pan": 0.1, "errors/test_tilt": 0.1, "errors/test_vergence": tests[step]}, step)
+    logger.close()
+    run_curves = evaluate.training_curves([run])["new"]["runs"][0]
+    first, second = run_curves["recovery"]
+    assert (first["step"], first["perturbation"], first["before"]["vergence"]) == (150, "vergence_gain=1.5", 0.5)
+    assert first["episodes_to_stay_below_1"] == 500 - 150 and first["last"]["vergence"] == 0.7  # up to the next change
+    assert second["episodes_to_stay_below_1"] is None and second["before"]["vergence"] == 0.7

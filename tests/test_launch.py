@@ -123,7 +123,7 @@ def test_a_learner_mode_run_learns(tmp_path):
     applied = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if r.get("applied")]
     assert len(applied) == 120 and all(r["perf/staleness"] == 0 for r in applied)  # never stale
     assert all("perf/learner_update_s" in r and "perf/queue_s" in r and "perf/acting_lag" in r for r in applied)
-    assert "perf/gradient_s" not in applied[0] or applied[0]["perf/gradient_s"] < 0.01  # no gradient on the worker
+    assert not any("perf/gradient_s" in r for r in applied)  # no gradient computed on the worker
     for loss, factor in (("losses/ae_magno", 0.6), ("losses/ae_parvo", 0.6), ("losses/critic_vergence", 0.8)):
         first = np.mean([r[loss] for r in applied[:20]])
         last = np.mean([r[loss] for r in applied[-20:]])

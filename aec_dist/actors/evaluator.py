@@ -18,6 +18,7 @@ from aec_dist.learner.agent import Agent
 from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
 from aec_dist.learner.networks import AECNet
 from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.perturb import Schedule
 
 
 class Evaluator:
@@ -25,6 +26,7 @@ class Evaluator:
         torch.set_num_threads(1)
         self.config, self.server = config, ray.get_actor(server_name)
         self.env = BinocularHeadEnv(config, frame_cache=EVAL_FRAME_CACHE)
+        self.schedule = Schedule(config.perturb)
         self.net = AECNet()
         self.agent = Agent(self.net)
 
@@ -35,8 +37,11 @@ class Evaluator:
         tag, ref = ray.get(self.server.latest.remote())
         self.net.set_flat(ray.get(ref[0]).flat)
         cfg = self.config
+        perturbation = self.schedule.index_at(episode)  # the head as the workers have it now
+        self.env.set_perturbation(self.schedule.state(perturbation))
         result = test_error(self.env, self.agent, n_stimuli=cfg.eval_stimuli, distance=cfg.eval_distance)
-        result.update(version=tag.version, episode=episode, seconds=time.perf_counter() - start)
+        result.update(version=tag.version, episode=episode, seconds=time.perf_counter() - start,
+                      perturbation=perturbation)
         ray.get(self.server.report_test.remote(result))
         return result
 

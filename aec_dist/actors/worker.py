@@ -30,6 +30,7 @@ from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
 from aec_dist.param_server.server import encode_gradient
 from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.perturb import Schedule
 
 
 class SimulatorWorker:
@@ -47,10 +48,16 @@ class SimulatorWorker:
         hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker keeps its experience
             self.buffer.add(**hello["mirror"])
+        self.schedule = Schedule(config.perturb)
+        self._perturb(hello["perturbation"])  # the state the run is in now (a restart, a resize)
         self.restarts = hello["restarts"]
         self.rng = worker_rng(config.seed, index, self.restarts)
         self.tag: WeightsTag | None = None
         self._adopt(*ray.get(self.server.latest.remote()))
+
+    def _perturb(self, index: int) -> None:
+        """The --perturb change in force at the server's episode count, from the next episode on."""
+        self.env.set_perturbation(self.schedule.state(index))
 
     def _register(self):
         return self.server.register.remote(self.index, ray.get_runtime_context().get_node_id(), os.getpid(),
@@ -79,6 +86,7 @@ class SimulatorWorker:
         if pending is None:
             return True
         reply: PushReply = ray.get(pending)
+        self._perturb(reply.perturbation)
         if adopt:
             self._adopt(reply.latest, reply.weights_ref)
         return not reply.stop
@@ -120,9 +128,11 @@ class SimulatorWorker:
             t3 = time.perf_counter()
             # Wall times (they include waiting for the CPU when the cores are shared) and this
             # process's CPU time for the cycle (with the previous push's serialisation).
-            summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0, "perf/gradient_s": t2 - t1,
+            summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0,
                        "perf/reply_wait_s": t3 - t2, "perf/fetch_s": fetch_s,
                        "perf/cycle_cpu_s": time.process_time() - cpu0 + self._push_cpu_s}
+            if not self.learner_mode:  # (in learner mode the server records perf/learner_update_s)
+                summary["perf/gradient_s"] = t2 - t1
             cpu0 = time.process_time()
             pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,
                                                    magno=episode.magno, actions=episode.actions,

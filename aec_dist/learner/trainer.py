@@ -23,6 +23,7 @@ from aec_dist.learner.update import Adam, compute_gradients
 from aec_dist.logs import Logger
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
+from aec_dist.sim.perturb import Schedule
 
 
 class Trainer:
@@ -40,6 +41,7 @@ class Trainer:
         self.env = BinocularHeadEnv(config)
         self.eval_env = BinocularHeadEnv(config, stimuli=self.env.stimuli, frame_cache=EVAL_FRAME_CACHE)
         self.agent = Agent(self.net)
+        self.schedule = Schedule(config.perturb)
         self.last_test: dict | None = None
         self._seeded = False
 
@@ -49,6 +51,7 @@ class Trainer:
         t0 = time.perf_counter()
         # The first episode seeds the environment; later ones continue its own stream.
         seed, self._seeded = (None if self._seeded else int(self.rng.integers(2**31))), True
+        self.env.set_perturbation(self.schedule.at(self.episodes))
         episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
                                reward_scale=cfg.reward_scale, seed=seed)
         self.buffer.add(episode.magno, episode.actions, episode.rewards)

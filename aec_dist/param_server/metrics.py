@@ -36,10 +36,13 @@ class RunMetrics:
         self.rate = metrics.Gauge("aec_throughput", "Per second over the last 30 s", tag_keys=run + ("kind",))
         self.workers = metrics.Gauge("aec_workers", "Workers the run has (changed by a resize)", tag_keys=run)
         self.bound = metrics.Gauge("aec_staleness_bound", "Gradients staler than this are dropped", tag_keys=run)
+        self.perturbation = metrics.Gauge("aec_perturbation", "Index of the --perturb change in force (-1: none)",
+                                          tag_keys=run)
 
     def on_push(self, worker: int, reason: str, staleness: int, version: int, summary: dict,
-                rates: dict[str, float], workers: int, bound: int) -> None:
+                rates: dict[str, float], workers: int, bound: int, perturbation: int = -1) -> None:
         self.workers.set(workers, tags=self.tags)
+        self.perturbation.set(perturbation, tags=self.tags)
         self.bound.set(bound, tags=self.tags)
         if reason != "applied":
             self.dropped.inc(1, tags={**self.tags, "reason": reason})

@@ -46,6 +46,7 @@ from aec_dist.learner.update import Adam, compute_gradients
 from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
+from aec_dist.sim.perturb import Schedule
 from aec_dist.storage import RunStorage, Syncer
 
 HEARTBEAT_LOST_S = 60.0
@@ -92,6 +93,7 @@ class ParameterServer:
         self.staleness_hist: collections.Counter[int] = collections.Counter()
         self.workers: dict[int, dict[str, Any]] = {}
         self.n_workers = config.workers  # the launcher's count (set_workers), for the staleness bound
+        self.schedule = Schedule(config.perturb)
         self._counts = [(0, config.workers)]  # (from version, worker count): see bound()
         self.removed: set[int] = set()
         self.mirrors: dict[int, ReplayBuffer] = {}
@@ -114,6 +116,12 @@ class ParameterServer:
         self._published: tuple[int, list] | None = None
         self.publish_interval_s = publish_interval_s
         self._published_at, self._put_s = 0.0, 0.0
+        episodes = self.counters["episodes"]
+        k = self.schedule.index_at(episodes)
+        if k >= 0 and self.schedule.index_at(episodes - 1) != k and episodes not in self.history["perturbations"]:
+            # a change at the very count this run starts from (--resume CKPT --perturb "E:..."):
+            # marked now, since no push will cross it
+            self.log.write({"perturbation/index": k, "perturbation/text": self.schedule.state(k).text()}, episodes)
         self.storage = RunStorage(config.storage) if config.storage else None
         self.syncer = Syncer(self.storage, self.run_dir, config.storage_sync_s) if self.storage else None
         self._outbox: queue.Queue | None = None
@@ -135,13 +143,15 @@ class ParameterServer:
 
     def _history_from_log(self) -> dict[str, list]:
         """The curves so far, from the run's own log (after a restart)."""
-        history: dict[str, list] = {"tests": [], "losses": []}
+        history: dict[str, list] = {"tests": [], "losses": [], "perturbations": []}
         path = self.run_dir / "metrics.jsonl"
         if path.is_file():
             block: list[dict] = []
             for r in read_jsonl(path):
                 if "errors/test_pan" in r:
                     history["tests"].append(r)
+                elif "perturbation/index" in r:
+                    history["perturbations"].append(r["step"])
                 elif r.get("applied"):
                     block.append(r)
                     if len(block) == LOSS_BLOCK:
@@ -204,6 +214,8 @@ class ParameterServer:
                 worker["last_staleness"] = staleness
                 if not learner and push.worker not in self.removed:  # a removed worker's buffer is never read
                     self._mirror(push)
+                if push.worker in self.removed:  # its last batch is gathered: its mirror can go (learner mode)
+                    self.mirrors.pop(push.worker, None)
                 self.recent.append(summary)
                 self._block.append({"step": self.counters["episodes"], **summary})
                 if len(self._block) == LOSS_BLOCK:
@@ -215,19 +227,31 @@ class ParameterServer:
             rates = self._throughput(now)
             version, episodes, n_workers, bound = self.version, self.counters["episodes"], self.n_workers, self.bound()
             removed = push.worker in self.removed
+            perturbation = self.schedule.index_at(episodes)
+        if reason == "applied" and self.schedule.changes and self.schedule.index_at(episodes - 1) != perturbation:
+            # the change takes effect from this episode count: marked in the log (and so the report)
+            self._emit(("test", {"perturbation/index": perturbation,
+                                 "perturbation/text": self.schedule.state(perturbation).text()}, episodes, None,
+                        False))
         record = {**summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
         save = reason == "applied" and version % self.config.checkpoint_every == 0
         self._emit(("push", record, episodes, (push.worker, reason, staleness, version, summary, rates,
-                                                         n_workers, bound), save))
+                                                         n_workers, bound, self.schedule.index_at(episodes)), save))
         if self.config.max_staleness == 0:  # the synchronous worker adopts the reply's weights
             tag, ref = self.latest()
         else:  # the others ask for the newest at the top of their loop: no ray.put here
             tag, ref = WeightsTag(self.incarnation, version), []
         done = (self.stop_requested or removed
                 or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes))
-        return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done)
+        return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done,
+                         perturbation=perturbation)
+
+    def _perturbation_status(self, episodes: int) -> dict[str, Any]:
+        k = self.schedule.index_at(episodes)
+        return {"index": k, "text": self.schedule.state(k).text(),
+                "since": self.schedule.changes[k][0] if k >= 0 else 0}
 
     def bound(self, base_version: int | None = None) -> int:
         """The staleness bound in force (it follows the worker count with the default -1);
@@ -254,10 +278,11 @@ class ParameterServer:
             if self.tensorboard is not None:
                 self.tensorboard.write(record, step)
             self.metrics.on_push(*metrics_args)
-        else:
+        else:  # an evaluation, or a perturbation change (metrics_args None)
             if self.tensorboard is not None:
-                self.tensorboard.write_through(record, step)
-            self.metrics.on_test(metrics_args)
+                self.tensorboard.write_through({k: v for k, v in record.items() if not isinstance(v, str)}, step)
+            if metrics_args is not None:
+                self.metrics.on_test(metrics_args)
         if save:
             self._save()
 
@@ -352,7 +377,8 @@ class ParameterServer:
             w.update(node=node, pid=pid, last_heartbeat=time.time(), state="running")
             mirror = self.mirrors.get(worker)
             w["restored_transitions"] = len(mirror) if mirror is not None else 0
-            return {"restarts": w["restarts"], "mirror": mirror.contents() if mirror is not None else None}
+            return {"restarts": w["restarts"], "mirror": mirror.contents() if mirror is not None else None,
+                    "perturbation": self.schedule.index_at(self.counters["episodes"])}
 
     @ray.method(concurrency_group="control")
     def restore_mirror(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
@@ -367,7 +393,7 @@ class ParameterServer:
         """The evaluator's SPEC §9 test error, at the episode and version it measured."""
         values = {f"errors/test_{j}": result[j] for j in JOINTS}
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
-                       "perf/eval_s": result.get("seconds", 0.0)})
+                       "perf/eval_s": result.get("seconds", 0.0), "eval/perturbation": result.get("perturbation", -1)})
         with self._lock:
             self.history["tests"].append({"step": result["episode"], **values})
         self._emit(("test", values, result["episode"], result, False))
@@ -434,6 +460,7 @@ class ParameterServer:
             "writer_backlog": self._outbox.qsize() if self._outbox is not None else 0,
             # Little's law: pushes waiting = their mean wait x the rate they are taken at
             "push_backlog": latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"], "mode": self.config.mode,
+            "perturbation": self._perturbation_status(counters["episodes"]),
             "tests": last_test,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
             "started": self.started,

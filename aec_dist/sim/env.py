@@ -20,6 +20,7 @@ import numpy as np
 
 from aec_dist.config import Config
 from aec_dist.sim.head import ACTIONS, JOINTS, Head, fixation_vergence_px
+from aec_dist.sim.perturb import NOMINAL, Perturbation
 from aec_dist.sim.retina import SIDE, magno_stack, parvo_of_magno, retina_frame
 from aec_dist.sim.scene import Scene
 from aec_dist.sim.stimuli import StimulusSet, make_texture
@@ -92,6 +93,15 @@ class BinocularHeadEnv(gym.Env):
         self.stimulus_name = ""
         self.images: tuple[np.ndarray, np.ndarray] | None = None
         self._magno: np.ndarray | None = None
+        self.perturbation = NOMINAL
+
+    def set_perturbation(self, perturbation: Perturbation) -> None:
+        """Change the head's body or optics (sim/perturb.py) from the next reset or step on."""
+        if perturbation != self.perturbation:
+            self.perturbation = perturbation
+            self.head.gains, self.head.drifts = perturbation.gains, perturbation.drifts
+            if self._frames is not None:
+                self._frames.clear()  # frames rendered with the old optics or geometry
 
     # --- episode ---
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -113,7 +123,7 @@ class BinocularHeadEnv(gym.Env):
             # Eyes at rest, screen moving at -error: the speed error is +error.
             self.screen_speed = -np.array([float(options.get("pan_error", 0.0)),
                                            float(options.get("tilt_error", 0.0))])
-            vergence = fixation_vergence_px(self.distance) + float(options.get("vergence_error", 0.0))
+            vergence = self._fixation(self.distance) + float(options.get("vergence_error", 0.0))
         else:
             self._next_view(rng)
             self.distance = float(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
@@ -121,7 +131,7 @@ class BinocularHeadEnv(gym.Env):
             direction = rng.uniform(0.0, 2 * math.pi)
             self.screen_speed = speed * np.array([math.cos(direction), math.sin(direction)])
             # The initial vergence fixates an independent random distance.
-            vergence = fixation_vergence_px(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
+            vergence = self._fixation(rng.uniform(cfg.screen_distance_min, cfg.screen_distance_max))
         self.head.reset(vergence)
         self.iteration = 0
         # Two frames before the first decision: the screen starts straight ahead and
@@ -147,7 +157,11 @@ class BinocularHeadEnv(gym.Env):
         s = self.head.state
         return {"pan": s.pan_speed - float(self.screen_speed[0]),
                 "tilt": s.tilt_speed - float(self.screen_speed[1]),
-                "vergence": s.vergence - fixation_vergence_px(self.distance)}
+                "vergence": s.vergence - self._fixation(self.distance)}
+
+    def _fixation(self, distance: float) -> float:
+        """The vergence that fixates the screen centre, with the head's true interocular distance."""
+        return fixation_vergence_px(distance, self.perturbation.interocular_m)
 
     def episode_state(self) -> EpisodeState:
         """A copy of the state of a controlled episode (reset with options)."""
@@ -173,7 +187,7 @@ class BinocularHeadEnv(gym.Env):
         assert self._magno is not None, "call reset() first"
         if self.images is None:  # the current frame came from the frame cache
             self._place_screen(self.iteration + 1)
-            self.images = self.scene.render(self.head.state, self.distance)
+            self.images = self.scene.render(self.head.state, self.distance, self.perturbation)
         return np.concatenate(self.images, axis=1)
 
     def close(self) -> None:
@@ -231,7 +245,7 @@ class BinocularHeadEnv(gym.Env):
                 self._frames.move_to_end(key)
                 self.images = None  # rendered again if render() asks for them
                 return frame
-        self.images = self.scene.render(self.head.state, self.distance)
+        self.images = self.scene.render(self.head.state, self.distance, self.perturbation)
         frame = retina_frame(*self.images)
         if key is not None:
             self._frames[key] = frame

@@ -29,9 +29,9 @@ def px_to_rad(px: float | np.ndarray) -> float | np.ndarray:
     return np.deg2rad(np.asarray(px) * PX_DEG)
 
 
-def fixation_vergence_px(distance_m: float) -> float:
+def fixation_vergence_px(distance_m: float, interocular_m: float = INTEROCULAR_M) -> float:
     """Vergence (px) that fixates a point straight ahead at this distance."""
-    return deg_to_px(math.degrees(2.0 * math.atan(INTEROCULAR_M / 2.0 / distance_m)))
+    return deg_to_px(math.degrees(2.0 * math.atan(interocular_m / 2.0 / distance_m)))
 
 
 @dataclass
@@ -54,6 +54,9 @@ class Head:
         self.pan_tilt_limit = deg_to_px(pan_tilt_range_deg)
         self.vergence_max = deg_to_px(vergence_max_deg)
         self.state = HeadState()
+        self.gains = np.ones(3)
+        """Motor gains per joint (a perturbation, sim/perturb.py): an action a executes gain*a + drift."""
+        self.drifts = np.zeros(3)
 
     def reset(self, vergence: float) -> None:
         self.state = HeadState(vergence=float(np.clip(vergence, 0.0, self.vergence_max)))
@@ -61,7 +64,7 @@ class Head:
     def apply(self, action: np.ndarray) -> None:
         """action: three indices into ACTIONS, in JOINTS order."""
         s = self.state
-        a_pan, a_tilt, a_verg = ACTIONS[np.asarray(action, dtype=np.int64)]
+        a_pan, a_tilt, a_verg = (ACTIONS[np.asarray(action, dtype=np.int64)] * self.gains + self.drifts).tolist()
         s.vergence = float(np.clip(s.vergence + a_verg, 0.0, self.vergence_max))
         s.pan, s.pan_speed = self._accelerate(s.pan, s.pan_speed, a_pan)
         s.tilt, s.tilt_speed = self._accelerate(s.tilt, s.tilt_speed, a_tilt)

@@ -42,6 +42,7 @@ with _quiet():
     import pybullet
 
 from aec_dist.sim.head import INTEROCULAR_M, PX_DEG, HeadState, px_to_rad  # noqa: E402 - after the quiet pybullet import above
+from aec_dist.sim.perturb import NOMINAL, Perturbation  # noqa: E402
 
 RENDER_PX = 96
 """Rendered side of each eye's image: the central 96x96 px of the 320x240 eye camera."""
@@ -67,16 +68,22 @@ def head_frame(pan_px: float, tilt_px: float) -> np.ndarray:
     return pan @ tilt
 
 
-def eye_poses(head: HeadState, distance_m: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(position, forward, up) of the left and right eye in render space."""
+def eye_poses(head: HeadState, distance_m: float, interocular_m: float = INTEROCULAR_M,
+              right_vertical_px: float = 0.0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(position, forward, up) of the left and right eye in render space; the right camera
+    turned up by right_vertical_px (a perturbation: a vertical misalignment)."""
     frame = head_frame(head.pan, head.tilt)
-    half_base = INTEROCULAR_M / 2 * RENDER_RADIUS_M / distance_m
+    half_base = interocular_m / 2 * RENDER_RADIUS_M / distance_m
     half_verg = float(px_to_rad(head.vergence)) / 2
     poses = []
     for side in (-1.0, 1.0):  # left eye at -x turns toward +x, right eye toward -x
         position = frame @ np.array([side * half_base, 0.0, 0.0])
         forward = frame @ np.array([-side * math.sin(half_verg), math.cos(half_verg), 0.0])
-        poses.append((position, forward, frame[:, 2]))
+        up = frame[:, 2]
+        if side > 0 and right_vertical_px:
+            a = float(px_to_rad(right_vertical_px))
+            forward, up = math.cos(a) * forward + math.sin(a) * up, math.cos(a) * up - math.sin(a) * forward
+        poses.append((position, forward, up))
     return poses
 
 
@@ -152,10 +159,13 @@ class Scene:
             self.screen, (frame @ np.array([0.0, RENDER_RADIUS_M, 0.0])).tolist(), _quaternion(turned),
             physicsClientId=self.client)
 
-    def render(self, head: HeadState, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """The left and right eye images, (96, 96, 3) uint8 each, row 0 at the top."""
+    def render(self, head: HeadState, distance_m: float, perturbation: Perturbation = NOMINAL
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The left and right eye images, (96, 96, 3) uint8 each, row 0 at the top (with
+        the perturbation's geometry and right-eye optics)."""
         images = []
-        for position, forward, up in eye_poses(head, distance_m):
+        for position, forward, up in eye_poses(head, distance_m, perturbation.interocular_m,
+                                               perturbation.right_vertical_px):
             view = pybullet.computeViewMatrix(position.tolist(), (position + forward).tolist(), up.tolist(),
                                               physicsClientId=self.client)
             _, _, rgba, _, _ = pybullet.getCameraImage(
@@ -163,7 +173,7 @@ class Scene:
                 lightAmbientCoeff=1.0, lightDiffuseCoeff=0.0, lightSpecularCoeff=0.0, shadow=0,
                 flags=pybullet.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
             images.append(np.asarray(rgba, dtype=np.uint8).reshape(RENDER_PX, RENDER_PX, 4)[:, :, :3].copy())
-        return images[0], images[1]
+        return images[0], perturbation.right_eye(images[1])
 
     def close(self) -> None:
         if self.client is not None and self.client >= 0:

@@ -122,3 +122,30 @@ def test_checkpoint_and_budget(server, tmp_path):
     ray.get(actor.request_stop.remote())
     reply = push(actor, ray.get(actor.latest.remote())[0])
     assert reply.stop and reply.reason == "budget" and not reply.applied
+
+
+def test_the_perturbation_schedule_follows_the_servers_episode_count(local_ray, tmp_path):
+    from aec_dist.actors.worker import SimulatorWorker
+    from aec_dist.logs import read_jsonl
+    from aec_dist.sim.perturb import NOMINAL, Perturbation
+
+    config = Config(run_dir=str(tmp_path / "run"), buffer_size=100, batch_size=10, tensorboard=False,
+                    perturb="2:vergence_gain=1.5,right_blur=1")
+    actor = ps.create(config, "perturbed", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
+    try:
+        worker = SimulatorWorker(config, 0, ps.actor_name("perturbed"))  # as a worker starting now
+        assert worker.env.perturbation == NOMINAL
+        tag, _ = ray.get(actor.latest.remote())
+        assert push(actor, tag).perturbation == -1
+        reply = push(actor, reply_tag := WeightsTag(tag.incarnation, 1))
+        assert reply.applied and reply.perturbation == 0 and reply_tag.version == 1
+        s = ray.get(actor.status.remote())["perturbation"]
+        assert s == {"index": 0, "text": "vergence_gain=1.5,right_blur=1", "since": 2}
+        # a worker (re)starting now applies the state the run is in, from the server's count
+        restarted = SimulatorWorker(config, 1, ps.actor_name("perturbed"))
+        assert restarted.env.perturbation == Perturbation(vergence_gain=1.5, right_blur=1.0)
+        ray.get(actor.save_checkpoint.remote())  # the writer has written everything before it
+        marks = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if "perturbation/index" in r]
+        assert [(r["step"], r["perturbation/text"]) for r in marks] == [(2, "vergence_gain=1.5,right_blur=1")]
+    finally:
+        ray.kill(actor, no_restart=True)
