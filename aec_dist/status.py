@@ -16,6 +16,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import grpc
 from google.protobuf.json_format import MessageToDict
@@ -109,7 +110,8 @@ def resize(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if not 1 <= args.resize <= 10_000:
         parser.error(f"--resize must be in [1, 10000], got {args.resize}")
     try:
-        token = (open(args.token_file).read().strip() if args.token_file else os.environ.get("AEC_GRPC_TOKEN", ""))
+        token = (Path(args.token_file).read_text().strip() if args.token_file
+                 else os.environ.get("AEC_GRPC_TOKEN", ""))
     except OSError as e:
         parser.error(f"cannot read --token-file {args.token_file}: {e.strerror}")
     if not token:
