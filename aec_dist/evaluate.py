@@ -130,14 +130,10 @@ def recovery(tests: list[dict], step: int, text: str, until: int | None) -> dict
     before the next change), and the last test error before the next change."""
     before = [r for r in tests if r["step"] < step]
     after = [r for r in tests if r["step"] >= step and (until is None or r["step"] < until)]
-    below = None
-    for i, r in enumerate(after):
-        if all(all(t[f"errors/test_{j}"] < 1 for j in JOINTS) for t in after[i:]):
-            below = r["step"] - step
-            break
+    below = first_staying_below([r["step"] for r in after], [max(r[f"errors/test_{j}"] for j in JOINTS) for r in after])
     pick = lambda r: {j: r[f"errors/test_{j}"] for j in JOINTS} if r else None  # noqa: E731
     return {"step": step, "perturbation": text, "before": pick(before[-1] if before else None),
-            "episodes_to_stay_below_1": below, "last": pick(after[-1] if after else None)}
+            "episodes_to_stay_below_1": None if below is None else below - step, "last": pick(after[-1] if after else None)}
 
 
 def _joint_limit_note(behaviour: dict) -> str:
@@ -161,17 +157,20 @@ def _run_config(run_dir: Path) -> dict:
         return {}
 
 
+def first_staying_below(episodes: list[int], values: list[float], threshold: float = 1.0) -> int | None:
+    """The first episode from which every later value is below threshold (None: never)."""
+    first = None
+    for e, v in zip(episodes, values):
+        first = (first if first is not None else e) if v < threshold else None
+    return first
+
+
 def _episodes_to_subpixel(summary: dict) -> dict:
     """Per joint and for all: the first tested episode from which the mean test error stays < 1."""
     episodes = summary["test_episode"]
-    result = {}
-    for name, values in [(j, summary[f"test_{j}_mean"]) for j in JOINTS] + [
-            ("all", [max(v) for v in zip(*(summary[f"test_{j}_mean"] for j in JOINTS))] if episodes else [])]:
-        first = None
-        for e, v in zip(episodes, values):
-            first = (first if first is not None else e) if v < 1 else None
-        result[name] = first
-    return result
+    return {name: first_staying_below(episodes, values) for name, values in
+            [(j, summary[f"test_{j}_mean"]) for j in JOINTS]
+            + [("all", [max(v) for v in zip(*(summary[f"test_{j}_mean"] for j in JOINTS))] if episodes else [])]}
 
 
 def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:

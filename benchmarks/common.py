@@ -13,6 +13,12 @@ from aec_dist.learner.update import resolve_precision
 RESULTS = Path(__file__).parent / "results"
 
 
+def proc_cpu_s(pid: int | str) -> float:
+    """CPU seconds (user + system) a process has used so far, from /proc/PID/stat."""
+    fields = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def machine() -> dict:
     import torch
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from aec_dist.config import Config
-from benchmarks.common import write_result
+from benchmarks.common import proc_cpu_s, write_result
 
 WARMUP_S = 25.0
 EVAL_EVERY = 200
@@ -57,17 +57,16 @@ def process_cpu_s() -> dict[str, float]:
     """CPU seconds so far of this machine's processes, summed by Ray actor class (from
     /proc: ray::SimulatorWorker, ray::Evaluator, ray::ParameterServer, ...) or command."""
     out: dict[str, float] = {}
-    tick = os.sysconf("SC_CLK_TCK")
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
             continue
         try:
             cmd = (Path("/proc") / pid / "cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
-            fields = (Path("/proc") / pid / "stat").read_text().rsplit(")", 1)[1].split()
+            cpu = proc_cpu_s(pid)
         except OSError:
             continue
         name = cmd.split(".")[0] if cmd.startswith("ray::") else Path(cmd).name or "?"
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        out[name] = out.get(name, 0.0) + cpu
     return out
 
 

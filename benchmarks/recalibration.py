@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from aec_dist.config import Config
+from aec_dist.evaluate import recovery
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS, machine
 
@@ -67,14 +68,6 @@ def static_test_error(run_dir: Path, perturbation: str) -> dict[str, float]:
     return {j: r[j] for j in JOINTS}
 
 
-def stays_below(curve: list[dict], threshold: float = 1.0) -> int | None:
-    """Episodes since the change from which every later test has all joints below threshold."""
-    for i, point in enumerate(curve):
-        if all(all(p[j] < threshold for j in JOINTS) for p in curve[i:]):
-            return point["since_change"]
-    return None
-
-
 def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every: int, out_dir: Path) -> dict:
     from aec_dist.learner import checkpoint
 
@@ -99,10 +92,10 @@ def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every:
     curve = [{"since_change": r["step"] - start, **{j: r[f"errors/test_{j}"] for j in JOINTS},
               "perturbation": r.get("eval/perturbation", -1)} for r in tests]
     marks = [r for r in records if "perturbation/index" in r]
+    around = recovery(tests, start, perturbation, None)  # as the evaluation report measures it
     return {"wall_s": time.time() - t0, "start_episode": start, "seed": seed, "curve": curve,
             "changes_logged": [(r["step"], r["perturbation/text"]) for r in marks],
-            "episodes_to_stay_below_1": stays_below(curve),
-            "final": {j: curve[-1][j] for j in JOINTS} if curve else None}
+            "episodes_to_stay_below_1": around["episodes_to_stay_below_1"], "final": around["last"]}
 
 
 def figure(results: list[dict], path: Path) -> None:

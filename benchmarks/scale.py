@@ -32,12 +32,11 @@ import tempfile
 import threading
 import time
 import uuid
-from pathlib import Path
 
 import numpy as np
 
 from aec_dist.config import Config
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import RESULTS, proc_cpu_s, write_result
 
 GENERATORS_MAX = 8
 WARMUP_S = 5.0
@@ -50,12 +49,6 @@ def default_cycle_s() -> float:
         return float(sum(v for k, v in stages.items() if not k.endswith("_limit_s")))
     except (OSError, KeyError, ValueError, TypeError, AttributeError):
         return 0.16
-
-
-def proc_cpu_s(pid: int) -> float:
-    """utime + stime of a process, seconds."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Generator:
@@ -121,6 +114,7 @@ class Generator:
 def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float) -> dict:
     import ray
 
+    from aec_dist.learner.networks import AECNet
     from aec_dist.param_server import server as ps
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -155,7 +149,7 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float) -> 
     latencies = [lat for v in stats.values() for when, lat in v["latencies"] if t1 <= when <= t2]
     pushes = sum(sum(t1 <= t <= t2 for t in v["pushes"]) for v in stats.values())
     fetches_total = sum(v["fetches"] for v in stats.values())
-    weights_bytes = status_weights_bytes()
+    weights_bytes = AECNet().n_params * 4
     push_bytes = weights_bytes // (2 if wire == "bf16" else 1) + 10 * 2 * 12 * 32 * 32 + 10 * 3 * (8 + 4)
     handled = applied + sum(drops.values())
     return {
@@ -193,12 +187,6 @@ def wire_numerics(repeat: int = 3) -> dict:
             out.setdefault(f"{part}_relative_l2", []).append(float(np.linalg.norm(b - a) / np.linalg.norm(a)))
             out.setdefault(f"{part}_cosine", []).append(float(a @ b / np.linalg.norm(a) / np.linalg.norm(b)))
     return {k: float(np.mean(v)) for k, v in out.items()}
-
-
-def status_weights_bytes() -> int:
-    from aec_dist.learner.networks import AECNet
-
-    return AECNet().n_params * 4
 
 
 def knee(rows: list[dict]) -> int | None:

@@ -26,6 +26,23 @@ def tiny() -> list[str]:
             "--no-tensorboard", "--grpc-address", f"127.0.0.1:{free_port()}"]
 
 
+def grpc_address(flags: list[str]) -> str:
+    """The --grpc-address in a flag list (the free port tiny() chose)."""
+    return flags[flags.index("--grpc-address") + 1]
+
+
+def grpc_status(stub):
+    """The run's GetStatus over gRPC, or None while the launch does not answer."""
+    import grpc
+
+    from aec_dist.v1 import status_pb2 as pb
+
+    try:
+        return stub.GetStatus(pb.GetStatusRequest(), timeout=5)
+    except grpc.RpcError:
+        return None
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -12,9 +12,19 @@ import pytest
 import yaml
 
 from aec_dist.config import build_parser, config_from_args
-from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import Cluster, free_port, ray_cli, short_temp_dir, start_launch, stop_node, tiny, wait_for
+from tests.ray_helpers import (
+    Cluster,
+    free_port,
+    grpc_address,
+    grpc_status,
+    ray_cli,
+    short_temp_dir,
+    start_launch,
+    stop_node,
+    tiny,
+    wait_for,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -129,20 +139,13 @@ def test_two_nodes_then_one(cluster, tmp_path):
                   "--node-ip-address=127.0.0.2", "--disable-usage-stats", f"--dashboard-agent-listen-port={free_port()}",
                   f"--metrics-export-port={free_port()}")
     assert out.returncode == 0, out.stdout + out.stderr
-    grpc_address = f"127.0.0.1:{free_port()}"
-    flags = [f for f in tiny() if not f.startswith("127.0.0.1:") and f != "--grpc-address"]
+    flags = tiny()
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
-                         "--run-dir", "run", *flags, "--grpc-address", grpc_address], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address))
-
-    def status():
-        try:
-            return stub.GetStatus(pb.GetStatusRequest(), timeout=5)
-        except grpc.RpcError:
-            return None
+                         "--run-dir", "run", *flags], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
 
     try:
-        s = wait_for(lambda: (st := status()) and len(st.workers) == 2 and all(w.episodes >= 2 for w in st.workers)
+        s = wait_for(lambda: (st := grpc_status(stub)) and len(st.workers) == 2 and all(w.episodes >= 2 for w in st.workers)
                      and st, 180, what="both workers training")
         nodes = {w.node_id for w in s.workers}
         assert len(nodes) == 2  # one worker on each node
@@ -161,10 +164,10 @@ def test_two_nodes_then_one(cluster, tmp_path):
         def worker(st):
             return next((w for w in st.workers if w.index == victim), None) if st else None
 
-        lost = wait_for(lambda: (st := status()) and worker(st) and f"its node {node2[:12]} died" in worker(st).last_loss
+        lost = wait_for(lambda: (st := grpc_status(stub)) and worker(st) and f"its node {node2[:12]} died" in worker(st).last_loss
                         and st, 150, what="the dead node's worker to be reported lost")
         episodes_then = lost.episodes
-        back = wait_for(lambda: (st := status()) and worker(st).state == "running" and worker(st).node_id != node2
+        back = wait_for(lambda: (st := grpc_status(stub)) and worker(st).state == "running" and worker(st).node_id != node2
                         and st.episodes > episodes_then + 5 and st, 240, what="training to go on")
         # The worker process was restarted elsewhere; the parameter server never went away.
         assert worker(back).restarts >= 1 and back.server_restarts == 0 and proc.poll() is None

@@ -17,7 +17,7 @@ from aec_dist.learner import checkpoint
 from aec_dist.logs import read_jsonl
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import descendants, free_port, launch, start_launch, tiny, wait_for
+from tests.ray_helpers import descendants, grpc_address, grpc_status, launch, start_launch, tiny, wait_for
 
 
 def applied_steps(run_dir):
@@ -56,20 +56,12 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     before = applied_steps(run_dir)
     assert max(before) > saved.counters["episodes"]  # steps the resumed run must not count twice
     target = saved.counters["episodes"] + 60
-    address = f"127.0.0.1:{free_port()}"
-    flags = [f for f in tiny() if f != "--grpc-address" and not f.startswith("127.0.0.1:")]
+    flags = tiny()
     resumed = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "1000",
-                            "--run-dir", "run", "--resume", "run", *flags, "--grpc-address", address], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(address))
-
-    def status():
-        try:
-            return stub.GetStatus(pb.GetStatusRequest(), timeout=5)
-        except grpc.RpcError:
-            return None
-
+                            "--run-dir", "run", "--resume", "run", *flags], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        wait_for(lambda: (st := status()) and st.episodes >= target, 240, what="the resumed run to train on")
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target, 240, what="the resumed run to train on")
         history = stub.GetHistory(pb.GetHistoryRequest(), timeout=10)
     finally:
         resumed.send_signal(signal.SIGINT)
@@ -146,34 +138,26 @@ def test_a_worker_that_fails_at_start_ends_the_run_with_a_clear_error_and_a_chec
     assert checkpoint.load(tmp_path / "run").version == 0
 
 
-def _grpc_status(stub):
-    try:
-        return stub.GetStatus(pb.GetStatusRequest(), timeout=5)
-    except grpc.RpcError:
-        return None
-
-
 def test_a_full_disk_while_checkpointing_keeps_the_last_checkpoint_and_says_so(tmp_path):
     """The parameter server's files may not grow past 8 MB (RLIMIT_FSIZE: writes fail as on
     a full disk): the 13.5 MB checkpoint fails, the previous one stays loadable, the status
     says so, training goes on, and the launch ends with an error instead of a false claim."""
     run_dir = tmp_path / "run"
-    address = f"127.0.0.1:{free_port()}"
-    flags = [f for f in tiny() if f != "--grpc-address" and not f.startswith("127.0.0.1:")]
+    flags = tiny()
     proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "10",
-                         "--run-dir", "run", *flags, "--grpc-address", address], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(address))
+                         "--run-dir", "run", *flags], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        before = wait_for(lambda: (st := _grpc_status(stub)) and st.last_checkpoint.version >= 10 and st, 180,
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 10 and st, 180,
                           what="a first checkpoint")
         limit = 8 * 2**20
         resource.prlimit(before.server_pid, resource.RLIMIT_FSIZE, (limit, limit))
-        failed = wait_for(lambda: (st := _grpc_status(stub)) and st.last_checkpoint.error and st, 180,
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.error and st, 180,
                           what="a checkpoint to fail")
         assert "not saved" in failed.last_checkpoint.error
         saved = checkpoint.load(run_dir)  # intact, at the version the status names
         assert saved.version == failed.last_checkpoint.version >= before.last_checkpoint.version
-        wait_for(lambda: (st := _grpc_status(stub)) and st.episodes > failed.episodes + 5, 120,
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes > failed.episodes + 5, 120,
                  what="training to go on")
     finally:
         proc.send_signal(signal.SIGINT)

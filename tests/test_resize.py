@@ -14,7 +14,7 @@ import ray
 
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import attached_cluster, start_launch, tiny, wait_for
+from tests.ray_helpers import attached_cluster, grpc_address, grpc_status, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def cluster():
 def run(cluster, tmp_path_factory):
     cwd = tmp_path_factory.mktemp("resize")
     flags = tiny()
-    address = flags[flags.index("--grpc-address") + 1]
+    address = grpc_address(flags)
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
                          "--run-dir", "run", *flags], cwd=cwd)
     wait_for(lambda: (cwd / "run" / "grpc_token").is_file(), 60, what="the token")
@@ -43,10 +43,7 @@ def run(cluster, tmp_path_factory):
 
 
 def _status(stub):
-    try:
-        return stub.GetStatus(pb.GetStatusRequest(), timeout=10)
-    except grpc.RpcError:
-        return pb.Status()
+    return grpc_status(stub) or pb.Status()  # an empty one while the run does not answer
 
 
 def _resize(run, n):

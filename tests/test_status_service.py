@@ -24,7 +24,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from aec_dist.learner import checkpoint
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import attached_cluster, free_port, launch, start_launch, tiny, wait_for
+from tests.ray_helpers import attached_cluster, free_port, grpc_address, launch, start_launch, tiny, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +36,10 @@ def cluster():
 @pytest.fixture(scope="module")
 def run(cluster, tmp_path_factory):
     cwd = tmp_path_factory.mktemp("launch")
-    address = f"127.0.0.1:{free_port()}"
-    flags = [a for a in tiny() if a not in ("--grpc-address",) and not a.startswith("127.0.0.1:")]
+    flags = tiny()
+    address = grpc_address(flags)
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "10",
-                         "--checkpoint-every", "1000", "--run-dir", "run", *flags, "--grpc-address", address],
-                        cwd=cwd)
+                         "--checkpoint-every", "1000", "--run-dir", "run", *flags], cwd=cwd)
     channel = grpc.insecure_channel(address)
     stub = pb_grpc.StatusServiceStub(channel)
     wait_for(lambda: _try(lambda: stub.GetStatus(pb.GetStatusRequest(), timeout=2).state == "running"), 120,
