@@ -216,10 +216,11 @@ def staleness_bound(max_staleness: int, workers: int) -> int:
     return 3 * workers + 8 if max_staleness == -1 else max_staleness
 
 
-def check_staleness_bound(max_staleness: int, workers: int) -> None:
+def check_staleness_bound(max_staleness: int, workers: int, mode: str = "gradients") -> None:
     """Refuse a bound that would drop most gradients: staleness is about workers-1, so a
-    bound below that drops more than half of them (0 with N > 1 drops almost all)."""
-    if max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
+    bound below that drops more than half of them (0 with N > 1 drops almost all). In
+    learner mode no gradient is ever stale: any bound is fine."""
+    if mode == "gradients" and max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
         raise ConfigError(
             f"max_staleness {max_staleness} with {workers} workers would drop most gradients (their staleness is "
             f"about workers-1 = {workers - 1}); leave it at -1 (3*workers+8 = {3 * workers + 8}) or give >= "

@@ -92,8 +92,8 @@ class WorkerSlot:
 def check_inputs(config: Config) -> None:
     """Everything that can be checked before touching Ray, so bad input fails fast."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
-    if config.mode == "gradients":  # (at launch, not in Config: an old checkpoint's config stays readable)
-        check_staleness_bound(config.max_staleness, config.workers)  # in learner mode nothing is ever stale
+    # (at launch, not in Config: an old checkpoint's config stays readable)
+    check_staleness_bound(config.max_staleness, config.workers, config.mode)
     if config.storage:
         RunStorage(config.storage).check()  # raises StorageError
     own = Path(config.run_dir) / checkpoint.FILE_NAME
@@ -241,8 +241,7 @@ class Launcher:
         if self.server is None or self.run.status.get("state") not in ("running", None):
             raise ResizeError("the run is not training (starting, or stopping)")
         try:
-            if self.config.mode == "gradients":
-                check_staleness_bound(self.config.max_staleness, count)
+            check_staleness_bound(self.config.max_staleness, count, self.config.mode)
         except ConfigError as e:
             raise ResizeError(str(e)) from None
         with self._resize_lock:  # one resize at a time; polls go on while it waits for CPUs
@@ -286,15 +285,12 @@ class Launcher:
         import ray
         from ray.util.placement_group import placement_group, remove_placement_group
 
-        with self._slots_lock:
-            reused = self.free_bundles[:needed]
-            del self.free_bundles[:len(reused)]
-        fresh = needed - len(reused)
+        with self._slots_lock:  # (only retirements add to them while this resize runs)
+            reusable = min(needed, len(self.free_bundles))
+        fresh = needed - reusable
         free = ray.available_resources().get("CPU", 0)
         total = ray.cluster_resources().get("CPU", 0)
         if fresh > free and not self.config.wait_for_nodes:
-            with self._slots_lock:
-                self.free_bundles[:0] = reused
             raise ResizeError(f"no CPU for {fresh} more workers: {free:g} of {total:g} CPUs are free (each worker "
                               f"needs 1; on an autoscaling cluster launch with --wait-for-nodes)")
         groups = [placement_group([{"CPU": 1}]) for _ in range(fresh)]
@@ -302,11 +298,12 @@ class Launcher:
         if not all(g.wait(timeout_seconds=max(0.0, deadline - time.time())) for g in groups):
             for g in groups:
                 remove_placement_group(g)
-            with self._slots_lock:
-                self.free_bundles[:0] = reused
             raise ResizeError(f"no CPU for {fresh} more workers within {self.config.placement_timeout_s:.0f} s "
                               f"({ray.available_resources().get('CPU', 0):g} of "
                               f"{ray.cluster_resources().get('CPU', 0):g} CPUs free)")
+        with self._slots_lock:
+            reused = self.free_bundles[:reusable]
+            del self.free_bundles[:reusable]
         return [(self.placement_group, b, False) for b in reused] + [(g, 0, True) for g in groups]
 
     def _retire_finished(self) -> None:

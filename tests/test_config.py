@@ -113,6 +113,7 @@ def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
             check_staleness_bound(config.max_staleness, config.workers)
     else:
         check_staleness_bound(config.max_staleness, config.workers)
+    check_staleness_bound(bound, workers, "learner")  # in learner mode nothing is stale: any bound is fine
     with pytest.raises(ConfigError, match="max_staleness must be >= 0, or -1"):
         Config(max_staleness=-2)
 

@@ -116,12 +116,6 @@ class ParameterServer:
         self._published: tuple[int, list] | None = None
         self.publish_interval_s = publish_interval_s
         self._published_at, self._put_s = 0.0, 0.0
-        episodes = self.counters["episodes"]
-        k = self.schedule.index_at(episodes)
-        if k >= 0 and self.schedule.index_at(episodes - 1) != k and episodes not in self.history["perturbations"]:
-            # a change at the very count this run starts from (--resume CKPT --perturb "E:..."):
-            # marked now, since no push will cross it
-            self.log.write({"perturbation/index": k, "perturbation/text": self.schedule.state(k).text()}, episodes)
         self.storage = RunStorage(config.storage) if config.storage else None
         self.syncer = Syncer(self.storage, self.run_dir, config.storage_sync_s) if self.storage else None
         self._outbox: queue.Queue | None = None
@@ -129,6 +123,9 @@ class ParameterServer:
             self._outbox = queue.Queue()
             self._writer = threading.Thread(target=self._write_loop, name="aec-server-writer", daemon=True)
             self._writer.start()
+        self._marked = set(self.history["perturbations"])  # steps whose change the log already marks
+        # a change at the very count this run starts from (--resume CKPT --perturb "E:...")
+        self._mark_change(self.counters["episodes"])
 
     def _checkpoint_to_restore(self, resume: str) -> Path | None:
         """After a crash of this run: its own latest checkpoint; else the --resume one."""
@@ -228,17 +225,14 @@ class ParameterServer:
             version, episodes, n_workers, bound = self.version, self.counters["episodes"], self.n_workers, self.bound()
             removed = push.worker in self.removed
             perturbation = self.schedule.index_at(episodes)
-        if reason == "applied" and self.schedule.changes and self.schedule.index_at(episodes - 1) != perturbation:
-            # the change takes effect from this episode count: marked in the log (and so the report)
-            self._emit(("test", {"perturbation/index": perturbation,
-                                 "perturbation/text": self.schedule.state(perturbation).text()}, episodes, None,
-                        False))
+        if reason == "applied":
+            self._mark_change(episodes)
         record = {**summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": version,
                   "applied": reason == "applied", "reason": reason, "incarnation": self.incarnation}
         save = reason == "applied" and version % self.config.checkpoint_every == 0
         self._emit(("push", record, episodes, (push.worker, reason, staleness, version, summary, rates,
-                                                         n_workers, bound, self.schedule.index_at(episodes)), save))
+                                                         n_workers, bound, perturbation), save))
         if self.config.max_staleness == 0:  # the synchronous worker adopts the reply's weights
             tag, ref = self.latest()
         else:  # the others ask for the newest at the top of their loop: no ray.put here
@@ -247,6 +241,15 @@ class ParameterServer:
                 or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes))
         return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done,
                          perturbation=perturbation)
+
+    def _mark_change(self, episodes: int) -> None:
+        """Log a --perturb change that takes effect at this episode count, once (the report
+        and the recovery table read these records)."""
+        k = self.schedule.index_at(episodes)
+        if k >= 0 and self.schedule.index_at(episodes - 1) != k and episodes not in self._marked:
+            self._marked.add(episodes)
+            self._emit(("test", {"perturbation/index": k, "perturbation/text": self.schedule.state(k).text()},
+                        episodes, None, False))
 
     def _perturbation_status(self, episodes: int) -> dict[str, Any]:
         k = self.schedule.index_at(episodes)
@@ -303,11 +306,6 @@ class ParameterServer:
             marker = threading.Event()
             self._outbox.put(marker)
             marker.wait(timeout)
-
-    @ray.method(concurrency_group="control")
-    def backlog(self) -> int:
-        """Records and saves queued for the writer thread."""
-        return self._outbox.qsize() if self._outbox is not None else 0
 
     @ray.method(concurrency_group="control")
     def set_workers(self, count: int, removed: list[int]) -> None:

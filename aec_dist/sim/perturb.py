@@ -91,16 +91,16 @@ class Perturbation:
 
     def right_eye(self, image: np.ndarray) -> np.ndarray:
         """The right eye's optics applied to its rendered (H, W, 3) uint8 image."""
-        if self.right_blur == 0 and self.right_contrast == 1 and (self.right_red, self.right_green,
-                                                                  self.right_blue) == (1, 1, 1):
+        gains = (self.right_red, self.right_green, self.right_blue)
+        blur, contrast, colour = self.right_blur > 0, self.right_contrast != 1, gains != (1, 1, 1)
+        if not (blur or contrast or colour):
             return image
         out = image.astype(np.float32)
-        if self.right_blur > 0:
+        if blur:
             out = cv2.GaussianBlur(out, (0, 0), self.right_blur, borderType=cv2.BORDER_REPLICATE)
-        if self.right_contrast != 1:
+        if contrast:
             out = 127.5 + self.right_contrast * (out - 127.5)
-        gains = (self.right_red, self.right_green, self.right_blue)
-        if gains != (1, 1, 1):
+        if colour:
             out *= np.array(gains, np.float32)
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
