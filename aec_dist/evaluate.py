@@ -83,6 +83,39 @@ def policy_probabilities(controlled: dict) -> dict:
     return out
 
 
+def claims(results: dict) -> dict:
+    """The paper's claims about one trained agent as numbers (per joint, from run_protocol):
+    - v_shape: reconstruction error at |error| = 4 over that at 0 (trained, and random
+      weights): well above 1 once the autoencoder has learnt the zero-error statistics;
+    - diagonal: the fraction of greedy actions that reduce a non-zero error, |e + a| < |e|
+      (an action adds to the error, sim/head.py); a diagonal policy scores near 1;
+    - within_1_after_1, _after_2: the fraction of behaviour-set runs (all starts and
+      stimuli) whose error is below 1 after one and after two iterations; from_4_...: the
+      same for the starts of 4 px (or px/iteration) either way, the paper's "errors of
+      4 px are mostly removed in one or two iterations"."""
+    controlled, random = results["controlled"], results["random_controlled"]
+    errors = np.array(controlled["errors"])
+    zero, four, nonzero = errors == 0, np.abs(errors) == 4, errors != 0
+
+    def ratio(recon: list) -> float:
+        recon = np.array(recon)  # (stimuli, errors)
+        return float(recon[:, four].mean() / recon[:, zero].mean())
+
+    out: dict = {}
+    for joint in JOINTS:
+        action = ACTIONS[np.array(controlled[joint]["greedy_action_index"])]  # (stimuli, errors)
+        reduces = np.abs(errors + action) < np.abs(errors)
+        runs = np.array(results["behaviour"]["trajectories"][joint])  # (starts, stimuli, iterations + 1)
+        fours = runs[np.abs(np.array(results["behaviour"]["starts"])) == 4]
+        out[joint] = {"v_shape_trained": ratio(controlled[joint]["recon"]), "v_shape_random": ratio(random[joint]["recon"]),
+                      "diagonal": float(reduces[:, nonzero].mean()),
+                      "within_1_after_1": float((np.abs(runs[:, :, 1]) < 1).mean()),
+                      "within_1_after_2": float((np.abs(runs[:, :, 2]) < 1).mean()),
+                      "from_4_within_1_after_1": float((np.abs(fours[:, :, 1]) < 1).mean()),
+                      "from_4_within_1_after_2": float((np.abs(fours[:, :, 2]) < 1).mean())}
+    return out
+
+
 def training_curves(run_dirs: list[Path]) -> dict:
     """Per reward: episodes, the epsilon-greedy error at episode end (means over blocks of
     100 episodes) and the test errors, mean and spread over the runs (seeds)."""
@@ -433,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, data in [("test_error", results["test_error"]), ("controlled_error_set", results["controlled"]),
                        ("behaviour_set", results["behaviour"]), ("random_weights_controlled_error_set",
                                                                  results["random_controlled"]),
-                       ("policy", policy_probabilities(results["controlled"])), ("training_curves", curves)]:
+                       ("policy", policy_probabilities(results["controlled"])), ("training_curves", curves),
+                       ("claims", claims(results))]:
         (out / f"{name}.json").write_text(json.dumps(data) + "\n")
     figures = draw(results, curves, out)
     print("animations", flush=True)

@@ -155,8 +155,11 @@ class Launcher:
     evaluation schedule), answers the control calls, and stops them. Its state is a
     RunState (one lock, read by the gRPC service's threads)."""
 
-    def __init__(self, config: Config, run_id: str | None = None):
+    def __init__(self, config: Config, run_id: str | None = None, reserved: Any = None):
         self.config = config
+        self.reserved = reserved
+        """A placement group reserved for the run by its caller (a sweep's trial): bundle i is
+        worker i's CPU, and in learner mode bundle `workers` is the server's; fixed size."""
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.run = RunState()
         self.health = WorkerHealth()
@@ -181,32 +184,33 @@ class Launcher:
         cfg = self.config
         cpus = ray.cluster_resources().get("CPU", 0)
         learner = server.learner_cpus(cfg)
-        if cpus < cfg.workers + learner and not cfg.wait_for_nodes:
+        if self.reserved is None and cpus < cfg.workers + learner and not cfg.wait_for_nodes:
             raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner
                                                                          else "")
                               + f": the cluster has {cpus:g} CPUs and each worker needs 1 (start more nodes, use "
                               f"--workers {max(1, int(cpus) - learner)}, or on an autoscaling cluster "
                               f"--wait-for-nodes)")
         node = ray.get_runtime_context().get_node_id()
-        if not learner:
+        if not learner and self.reserved is None:
             self._place_workers()
         (Path(cfg.run_dir) / "run.json").write_text(json.dumps(
             {"run_id": self.run_id, "started": time.time(), "config": cfg.persistable()}, indent=1) + "\n")
         # in learner mode the server takes its CPUs on this node (the run directory's) first
-        self.server = server.create(cfg, self.run_id, cfg.resume, node)
+        self.server = server.create(cfg, self.run_id, cfg.resume, node,
+                                    bundle=(self.reserved, cfg.workers) if learner and self.reserved else None)
         try:
             status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S if not learner
                              else max(STATUS_TIMEOUT_S, cfg.placement_timeout_s))
         except ray.exceptions.GetTimeoutError:
             raise LaunchError(f"the learner could not start: it needs {learner} free CPU(s) on the launcher's node, "
                               f"where the run directory is") from None
-        if learner:
+        if learner and self.reserved is None:
             self._place_workers()
         self.run.set(status=status, status_time=time.time())
         name = server.actor_name(self.run_id)
         self.evaluator = evaluator.create(cfg, name, self.run_id, node)
         for i in range(cfg.workers):
-            self._add_worker(i, self.placement_group, i, own_group=False)
+            self._add_worker(i, self.reserved or self.placement_group, i, own_group=False)
         self.evals = EvalSchedule(cfg.eval_every, status["counters"]["episodes"])
 
     def _place_workers(self) -> None:
@@ -240,6 +244,8 @@ class Launcher:
             raise ResizeError(f"workers must be in [1, {MAX_WORKERS}], got {count}")
         if self.server is None or self.run.status.get("state") not in ("running", None):
             raise ResizeError("the run is not training (starting, or stopping)")
+        if self.reserved is not None:
+            raise ResizeError("this run's CPUs are a sweep trial's reservation: its worker count is fixed")
         try:
             check_staleness_bound(self.config.max_staleness, count, self.config.mode)
         except ConfigError as e:
@@ -463,12 +469,39 @@ class Launcher:
             remove_placement_group(self.placement_group)
 
 
+def drive(launcher: Launcher, on_status=None) -> tuple[bool, dict]:
+    """Poll a started run until it is done or asked to stop (on_status sees each status),
+    then stop it, with the final evaluation if it is done. Returns (done, checkpoint)."""
+    run = launcher.run
+    while not run.stop_reason and not launcher.finished():
+        status = launcher.poll()
+        if on_status is not None:
+            on_status(status)
+        time.sleep(POLL_S)
+    completed = launcher.finished()
+    run.set(state="stopping")
+    ckpt = launcher.stop(evaluate=completed)
+    run.set(state="done" if completed else "stopped")
+    return completed, ckpt
+
+
 def eta_text(episodes: int, target: int, start_episodes: int, elapsed: float) -> str:
     """Time left at this launch's mean rate so far (evaluations included)."""
     done = episodes - start_episodes
     if not target or done <= 0 or elapsed <= 0:
         return "ETA -"
     return f"ETA {max(0, target - episodes) / (done / elapsed) / 60:.1f} min"
+
+
+def progress_printer(every_s: float, start: float, first: int):
+    """An on_status for drive(): a progress line every every_s seconds."""
+    last = [0.0]
+
+    def on_status(status: dict) -> None:
+        if time.time() - last[0] >= every_s:
+            last[0] = time.time()
+            print(progress_line(status, time.time() - start, first), flush=True)
+    return on_status
 
 
 def progress_line(status: dict, elapsed: float, start_episodes: int = 0) -> str:
@@ -595,18 +628,8 @@ def _run(config: Config) -> int:
                  if status.get("restored_from") else "")
               + f", staleness bound {status['staleness']['bound']}"
               + (f"\n{w}" if (w := staleness_warning(config.max_staleness, config.workers)) else ""), flush=True)
-        last_print = 0.0
         first = status["counters"]["episodes"]
-        while not run.stop_reason and not launcher.finished():
-            status = launcher.poll()
-            if time.time() - last_print >= config.log_every:
-                last_print = time.time()
-                print(progress_line(status, time.time() - start, first), flush=True)
-            time.sleep(POLL_S)
-        completed = launcher.finished()
-        run.set(state="stopping")
-        ckpt = launcher.stop(evaluate=completed)
-        run.set(state="done" if completed else "stopped")
+        completed, ckpt = drive(launcher, progress_printer(config.log_every, start, first))
         elapsed = time.time() - start
         print(progress_line(run.status, elapsed, first))
         if run.final_test:

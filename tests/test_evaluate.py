@@ -14,6 +14,7 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import JsonlLogger
 from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.head import JOINTS
 
 FIGURES = ["reconstruction_vs_error.png", "reconstruction_by_scale.png", "policy.png", "behaviour.png",
            "training_curves.png"]
@@ -74,6 +75,11 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     assert curves["new"]["test_episode"] == [0, 2, 4]
     behaviour = json.loads((report / "behaviour_set.json").read_text())
     assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 2, 21)
+    claims = json.loads((report / "claims.json").read_text())  # from the JSON beside it
+    assert claims == evaluate.claims({"controlled": json.loads((report / "controlled_error_set.json").read_text()),
+                                      "random_controlled": json.loads(
+                                          (report / "random_weights_controlled_error_set.json").read_text()),
+                                      "behaviour": behaviour})
     # 20 iterations of pursuit at 4 px/iteration reach the +-20 deg range: the caption says so.
     assert "range (71 px) after about 18 iterations" in (report / "index.html").read_text()
 
@@ -130,3 +136,28 @@ def test_the_report_measures_the_recovery_after_each_perturbation(tmp_path):
     assert (first["step"], first["perturbation"], first["before"]["vergence"]) == (150, "vergence_gain=1.5", 0.5)
     assert first["episodes_to_stay_below_1"] == 500 - 150 and first["last"]["vergence"] == 0.7  # up to the next change
     assert second["episodes_to_stay_below_1"] is None and second["before"]["vergence"] == 0.7
+
+
+def test_claims_are_the_paper_s_four_numbers_per_joint():
+    errors = [-4.0, -0.5, 0.0, 0.5, 4.0]
+    action = {a: i for i, a in enumerate(evaluation.ACTIONS.tolist())}
+    # per stimulus: greedy actions for each error; one stimulus is diagonal, the other wrong-signed
+    greedy = [[action[4.0], action[0.5], action[0.0], action[-0.5], action[-4.0]],
+              [action[-1.0], action[-0.5], action[1.0], action[0.5], action[1.0]]]
+    trained = [[4.0, 2.0, 1.0, 2.0, 4.0], [8.0, 4.0, 2.0, 4.0, 8.0]]  # V-shaped: 4x at |4| over 0
+    flat = [[1.0] * 5, [1.0] * 5]
+    starts = [-4.0, 0.0, 4.0]
+    # (starts, stimuli, iterations + 1): from -4 one stimulus is within 1 after 1 iteration, the other after 2
+    trajectories = [[[-4.0, -0.5, 0.0], [-4.0, -2.0, 0.9]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+                    [[4.0, 3.0, 2.0], [4.0, 3.0, 1.5]]]
+    results = {"controlled": {"errors": errors, **{j: {"recon": trained, "greedy_action_index": greedy} for j in JOINTS}},
+               "random_controlled": {"errors": errors, **{j: {"recon": flat} for j in JOINTS}},
+               "behaviour": {"starts": starts, "trajectories": {j: trajectories for j in JOINTS}}}
+    claims = evaluate.claims(results)
+    for j in JOINTS:
+        c = claims[j]
+        assert c["v_shape_trained"] == pytest.approx(4.0) and c["v_shape_random"] == pytest.approx(1.0)
+        assert c["diagonal"] == pytest.approx(4 / 8)  # the non-zero errors: all of stimulus 0, none of 1
+        assert c["within_1_after_1"] == pytest.approx(3 / 6) and c["within_1_after_2"] == pytest.approx(4 / 6)
+        assert c["from_4_within_1_after_1"] == pytest.approx(1 / 4)
+        assert c["from_4_within_1_after_2"] == pytest.approx(2 / 4)

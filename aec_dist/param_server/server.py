@@ -535,19 +535,22 @@ def learner_cpus(config: Config) -> int:
 
 
 def create(config: Config, run_id: str, resume: str, node_id: str, background_writes: bool = True,
-           publish_interval_s: float | None = None):
+           publish_interval_s: float | None = None, bundle: tuple | None = None):
     """The named, restartable actor, pinned to the launcher's node (where the run
     directory is), with no CPU reserved in gradients mode (applying Adam is a few ms per
     update) and `torch_threads` CPUs in learner mode (it computes every update).
     The pin is hard: Ray ignores a soft affinity for an actor that asks for no resources
     and picks a random node (ray-project/ray#25360); if the launcher's node dies, the
-    launcher dies with it anyway."""
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+    launcher dies with it anyway. bundle=(placement group, index): the learner's CPUs are
+    that bundle of a reservation made by the caller (a sweep's trial) instead."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
     actor_class = ray.remote(concurrency_groups={"grad": 1, "control": 4})(ParameterServer)
+    where = (PlacementGroupSchedulingStrategy(bundle[0], placement_group_bundle_index=bundle[1]) if bundle
+             else NodeAffinitySchedulingStrategy(node_id=node_id, soft=False))
     return actor_class.options(
         name=actor_name(run_id), num_cpus=learner_cpus(config), max_restarts=-1, max_task_retries=-1,
-        scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=False),
+        scheduling_strategy=where,
     ).remote(config, run_id, resume, background_writes, publish_interval_s)
 
 

@@ -1,0 +1,96 @@
+"""`python -m aec_dist.sweep`: the grid, bad input, and a real tiny sweep on Ray Tune that
+is interrupted mid-trial (SIGINT) and continued with --resume."""
+
+import json
+import signal
+import subprocess
+import sys
+
+import grpc
+import pytest
+
+from aec_dist import sweep
+from aec_dist.learner import checkpoint
+from aec_dist.v1 import status_pb2_grpc as pb_grpc
+from tests.ray_helpers import EMBEDDED, grpc_status, wait_for
+
+
+def test_seeds_grid_and_trial_names():
+    assert sweep.parse_seeds("1-3,8,2") == [1, 2, 3, 8]
+    assert sweep.parse_grid(["ae-lr=1e-4,5e-4", "tensorboard=false"]) == {"ae_lr": [1e-4, 5e-4], "tensorboard": [False]}
+    names = [t["name"] for t in sweep.trials([1, 2], ["new", "old"], {"stimuli": ["/data/mcgill/"]})]
+    assert names == ["reward-new_stimuli-mcgill_seed-1", "reward-new_stimuli-mcgill_seed-2",
+                     "reward-old_stimuli-mcgill_seed-1", "reward-old_stimuli-mcgill_seed-2"]
+    assert sweep.group_key({"reward": "new", "stimuli": "x", "seed": 3}) == "reward=new stimuli=x"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seeds", "one"], "--seeds must be numbers"),
+    (["--grid", "nosuch=1"], "not a config field"),
+    (["--grid", "seed=1,2"], "use --seeds"),
+    (["--grid", "workers=0"], "bad value '0'"),
+    (["--grid", "reward_scale"], "FIELD=V1,V2"),
+    (["--cross-stimuli", "/no/such/folder"], "--cross-stimuli"),
+    (["--grid", "stimuli=/no/such/folder"], "/no/such/folder"),
+    (["--stimuli", "/no/such/folder"], "/no/such/folder"),
+])
+def test_bad_input_is_a_clear_error_before_anything_starts(tmp_path, capsys, args, message):
+    assert sweep.main(["--sweep-dir", str(tmp_path / "s"), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "s" / sweep.SWEEP_FILE).exists()
+
+
+def test_resume_needs_a_sweep_and_nothing_else(tmp_path, capsys):
+    assert sweep.main(["--resume", str(tmp_path)]) == 2
+    assert "not a sweep directory" in capsys.readouterr().err
+    (tmp_path / sweep.SWEEP_FILE).write_text("{}")
+    assert sweep.main(["--resume", str(tmp_path), "--episodes", "5"]) == 2
+    assert "drop --episodes" in capsys.readouterr().err
+    assert sweep.main(["--sweep-dir", str(tmp_path)]) == 2  # a new sweep never overwrites one
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path):
+    sweep_dir = tmp_path / "sweep"
+    trials = sweep_dir / "trials"
+    first, second = trials / "reward-new_seed-1", trials / "reward-new_seed-2"
+    cmd = [sys.executable, "-m", "aec_dist.sweep"]
+    proc = subprocess.Popen(
+        [*cmd, "--sweep-dir", str(sweep_dir), "--seeds", "1-2", "--workers", "1", "--episodes", "40",
+         "--eval-every", "0", "--eval-stimuli", "1", "--protocol-stimuli", "1", "--checkpoint-every", "5",
+         "--max-concurrent", "1", "--batch-size", "50", "--no-tensorboard", *EMBEDDED],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (second / checkpoint.FILE_NAME).is_file() or proc.poll() is not None, 240,
+                 what="the second trial's first checkpoint")
+        assert (first / sweep.TRIAL_FILE).is_file()  # one at a time: the first trial has finished
+        # while it trains, a trial is a normal run: its status answers over gRPC
+        address = (second / sweep.GRPC_ADDRESS_FILE).read_text().strip()
+        with grpc.insecure_channel(address) as channel:
+            status = grpc_status(pb_grpc.StatusServiceStub(channel))
+        assert status is not None and (status.config["seed"], status.config["reward"]) == ("2", "new"), status
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, out
+    assert "continue with: python -m aec_dist.sweep --resume" in out
+    assert not (second / sweep.TRIAL_FILE).exists(), "the second trial was to be interrupted mid-run"
+    kept = {p: p.stat().st_mtime_ns for p in first.iterdir()}
+
+    resumed = subprocess.run([*cmd, "--resume", str(sweep_dir)], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert {p: p.stat().st_mtime_ns for p in first.iterdir()} == kept  # not redone, not touched
+    assert "trial reward-new_seed-2: 1 workers" in resumed.stdout and "resumed at version" in resumed.stdout
+    assert "trial reward-new_seed-1: 1 workers" not in resumed.stdout
+    summary = json.loads((sweep_dir / "summary.json").read_text())
+    assert [(t["config"]["seed"], t["config"]["reward"], t["finished"]) for t in summary["trials"]] == [
+        (1, "new", True), (2, "new", True)]
+    for t in summary["trials"]:
+        assert t["episodes"] >= 40 and t["test_curve"]["episode"][-1] >= 40
+        assert set(t["claims"]) == {"pan", "tilt", "vergence"}
+        checkpoint.load(t["run_dir"])  # a normal run directory: its checkpoint continues or evaluates
+    group = summary["groups"]["reward=new"]
+    assert group["finished"] == 2 and group["final_test"]["pan"]["n"] == 2
+    assert (sweep_dir / "report" / "index.html").is_file() and (sweep_dir / "report" / "training.png").is_file()
