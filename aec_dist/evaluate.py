@@ -86,7 +86,7 @@ def policy_probabilities(controlled: dict) -> dict:
 def claims(results: dict) -> dict:
     """The paper's claims about one trained agent as numbers (per joint, from run_protocol):
     - v_shape: reconstruction error at |error| = 4 over that at 0 (trained, and random
-      weights): well above 1 once the autoencoder has learnt the zero-error statistics;
+      weights): above 1 once the autoencoder has learnt the zero-error statistics (random: 1);
     - diagonal: the fraction of greedy actions that reduce a non-zero error, |e + a| < |e|
       (an action adds to the error, sim/head.py); a diagonal policy scores near 1;
     - within_1_after_1, _after_2: the fraction of behaviour-set runs (all starts and
