@@ -143,17 +143,24 @@ def training_curves(run_dirs: list[Path]) -> dict:
         groups.setdefault(str(config.get("reward", "?")), []).append(curve)
     out = {}
     for reward, curves in groups.items():
-        summary: dict = {"runs": curves,
-                         "perturbations": sorted({tuple(p) for c in curves for p in c["perturbations"]})}
-        for kind in ("train", "test"):
-            n = min(len(c[f"{kind}_episode"]) for c in curves)
-            summary[f"{kind}_episode"] = curves[0][f"{kind}_episode"][:n]
-            for j in JOINTS:
-                values = np.array([c[f"{kind}_{j}"][:n] for c in curves])
-                summary[f"{kind}_{j}_mean"] = values.mean(axis=0).tolist()
-                summary[f"{kind}_{j}_std"] = values.std(axis=0).tolist()
-        summary["episodes_to_subpixel"] = _episodes_to_subpixel(summary)
+        summary: dict = {"runs": curves, "perturbations": sorted({tuple(p) for c in curves for p in c["perturbations"]}),
+                         **pool_runs(curves)}
+        summary["episodes_to_subpixel"] = episodes_to_subpixel(summary, "_mean")
         out[reward] = summary
+    return out
+
+
+def pool_runs(curves: list[dict]) -> dict:
+    """Mean and spread over runs (seeds) of their training and test curves, over the
+    points all of them have: {kind}_episode, {kind}_{joint}_mean and _std."""
+    out: dict = {}
+    for kind in ("train", "test"):
+        n = min(len(c[f"{kind}_episode"]) for c in curves)
+        out[f"{kind}_episode"] = curves[0][f"{kind}_episode"][:n]
+        for j in JOINTS:
+            values = np.array([c[f"{kind}_{j}"][:n] for c in curves])
+            out[f"{kind}_{j}_mean"] = values.mean(axis=0).tolist()
+            out[f"{kind}_{j}_std"] = values.std(axis=0).tolist()
     return out
 
 
@@ -198,12 +205,13 @@ def first_staying_below(episodes: list[int], values: list[float], threshold: flo
     return first
 
 
-def _episodes_to_subpixel(summary: dict) -> dict:
-    """Per joint and for all: the first tested episode from which the mean test error stays < 1."""
-    episodes = summary["test_episode"]
+def episodes_to_subpixel(curve: dict, suffix: str = "") -> dict:
+    """Per joint and for all: the first tested episode from which the test error stays < 1,
+    in one run's curve (test_{joint}) or a pooled one (suffix "_mean")."""
+    episodes = curve["test_episode"]
     return {name: first_staying_below(episodes, values) for name, values in
-            [(j, summary[f"test_{j}_mean"]) for j in JOINTS]
-            + [("all", [max(v) for v in zip(*(summary[f"test_{j}_mean"] for j in JOINTS))] if episodes else [])]}
+            [(j, curve[f"test_{j}{suffix}"]) for j in JOINTS]
+            + [("all", [max(v) for v in zip(*(curve[f"test_{j}{suffix}"] for j in JOINTS))] if episodes else [])]}
 
 
 def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:

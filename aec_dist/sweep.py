@@ -280,15 +280,12 @@ def summarise(sweep_dir: Path) -> dict:
         if run:
             record["test_curve"] = {"episode": run["test_episode"], **{j: run[f"test_{j}"] for j in JOINTS}}
             record["train_curve"] = {"episode": run["train_episode"], **{j: run[f"train_{j}"] for j in JOINTS}}
-            below = {j: evaluate.first_staying_below(run["test_episode"], run[f"test_{j}"]) for j in JOINTS}
-            below["all"] = evaluate.first_staying_below(
-                run["test_episode"], [max(v) for v in zip(*(run[f"test_{j}"] for j in JOINTS))])
-            record["episodes_to_stay_below_1"] = below
+            record["episodes_to_stay_below_1"] = evaluate.episodes_to_subpixel(run)
         if result:
             record.update({k: result[k] for k in ("final_test", "claims", "cross_test", "train_s", "episodes_per_s",
                                                   "protocol_stimuli") if k in result})
         out_trials.append(record)
-        groups.setdefault(group_key(t["overrides"]), []).append(record)
+        groups.setdefault(group_key(t["overrides"]), []).append((record, run))
     return {"sweep_dir": str(sweep_dir), "grid": spec["grid"], "base": spec["base"], "trials": out_trials,
             "groups": {k: _pool(v) for k, v in groups.items()}}
 
@@ -304,7 +301,11 @@ def _mean_std(values: list[float]) -> dict:
     return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)} if values else None
 
 
-def _pool(records: list[dict]) -> dict:
+def _pool(trials: list[tuple[dict, dict | None]]) -> dict:
+    """A group's means and standard deviations over its finished trials: (record, curves) pairs."""
+    from aec_dist import evaluate
+
+    records = [r for r, _ in trials]
     done = [r for r in records if r["finished"]]
     out: dict = {"seeds": [r["overrides"].get("seed") for r in records], "finished": len(done)}
     out["final_test"] = {j: _mean_std([r["final_test"][j] for r in done]) for j in JOINTS}
@@ -318,14 +319,12 @@ def _pool(records: list[dict]) -> dict:
                                               "never": len(done) - len(reached)}
     claims = [r["claims"] for r in done if "claims" in r]
     out["claims"] = {j: {k: _mean_std([c[j][k] for c in claims]) for k in claims[0][j]} for j in JOINTS} if claims else {}
-    curves = [r for r in done if "test_curve" in r]
-    if curves:
+    runs = [run for r, run in trials if r["finished"] and run]
+    if runs:
+        pooled = evaluate.pool_runs(runs)
         for kind in ("test", "train"):
-            n = min(len(r[f"{kind}_curve"]["episode"]) for r in curves)
-            out[f"{kind}_curve"] = {"episode": curves[0][f"{kind}_curve"]["episode"][:n]}
-            for j in JOINTS:
-                values = np.array([r[f"{kind}_curve"][j][:n] for r in curves])
-                out[f"{kind}_curve"][j] = {"mean": values.mean(axis=0).tolist(), "std": values.std(axis=0).tolist()}
+            out[f"{kind}_curve"] = {"episode": pooled[f"{kind}_episode"],
+                                    **{j: {k: pooled[f"{kind}_{j}_{k}"] for k in ("mean", "std")} for j in JOINTS}}
     return out
 
 
@@ -335,26 +334,31 @@ def _pm(stat: dict | None, digits: int = 2) -> str:
     return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
+def tables(summary: dict) -> list[tuple[list[str], list[list[str]]]]:
+    """The sweep's numbers as (header, rows) tables: results per group, and the claims per
+    group and joint (left out when no trial has finished its protocol)."""
+    results = [[key, f"{g['finished']}/{len(g['seeds'])}", " / ".join(_pm(g["final_test"][j]) for j in JOINTS),
+                f"{_pm(below, 0)} (never: {below['never']})",
+                "-" if g["subpixel_all_at_end"] is None else f"{g['subpixel_all_at_end']:.0%}",
+                " / ".join(_pm(g["cross_test"][j]) for j in JOINTS)]
+               for key, g in summary["groups"].items() for below in [g["episodes_to_stay_below_1"]["all"]]]
+    claims = [[key, j, f"{_pm(c['v_shape_trained'])} ({_pm(c['v_shape_random'])})", _pm(c["diagonal"]),
+               f"{_pm(c.get('from_4_within_1_after_1'))} / {_pm(c.get('from_4_within_1_after_2'))}",
+               f"{_pm(c['within_1_after_1'])} / {_pm(c['within_1_after_2'])}"]
+              for key, g in summary["groups"].items() for j, c in g["claims"].items()]
+    out = [(["group", "seeds done", "final test error pan / tilt / vergence", "episodes until < 1 stays (all joints)",
+             "sub-pixel at end", "cross-stimuli test error"], results)]
+    if claims:
+        out.append((["group", "joint", "V-shape: error 4 over 0, trained (random)", "diagonal policy",
+                     "within 1 after 1 / 2 iterations, from ±4", "same, all starts −4…4"], claims))
+    return out
+
+
 def table(summary: dict) -> str:
-    """The sweep's numbers as Markdown (the README's Results take it as it is)."""
-    lines = ["| group | seeds done | final test error pan / tilt / vergence | episodes until < 1 stays (all joints) "
-             "| sub-pixel at end | cross-stimuli test error |", "|---|---|---|---|---|---|"]
-    for key, g in summary["groups"].items():
-        below = g["episodes_to_stay_below_1"]["all"]
-        lines.append(f"| {key} | {g['finished']}/{len(g['seeds'])} | "
-                     + " / ".join(_pm(g["final_test"][j]) for j in JOINTS)
-                     + f" | {_pm(below, 0)} (never: {below['never']}) | "
-                     + ("-" if g["subpixel_all_at_end"] is None else f"{g['subpixel_all_at_end']:.0%}") + " | "
-                     + " / ".join(_pm(g["cross_test"][j]) for j in JOINTS) + " |")
-    claim_rows = ["", "| group | joint | V-shape: error 4 over 0, trained (random) | diagonal policy "
-                  "| within 1 after 1 / 2 iterations, from ±4 | same, all starts −4…4 |", "|---|---|---|---|---|---|"]
-    for key, g in summary["groups"].items():
-        for j, c in g["claims"].items():
-            claim_rows.append(
-                f"| {key} | {j} | {_pm(c['v_shape_trained'])} ({_pm(c['v_shape_random'])}) | {_pm(c['diagonal'])} | "
-                f"{_pm(c.get('from_4_within_1_after_1'))} / {_pm(c.get('from_4_within_1_after_2'))} | "
-                f"{_pm(c['within_1_after_1'])} / {_pm(c['within_1_after_2'])} |")
-    return "\n".join(lines + (claim_rows if len(claim_rows) > 3 else [])) + "\n"
+    """The sweep's tables as Markdown (the README's Results take it as it is)."""
+    line = lambda cells: "| " + " | ".join(cells) + " |"  # noqa: E731
+    return "\n\n".join("\n".join([line(header), "|" + "---|" * len(header), *map(line, rows)])
+                       for header, rows in tables(summary)) + "\n"
 
 
 def report(summary: dict, out: Path) -> None:
@@ -389,22 +393,14 @@ def report(summary: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "training.png", dpi=90)
     plt.close(fig)
-    rows = table(summary).splitlines()
-    cells = lambda line: [c.strip() for c in line.strip("|").split("|")]  # noqa: E731
-    body, header = "", True
-    for line in rows:
-        if not line.strip():
-            body += "</table><table border=1>"
-            header = True
-        elif not line.startswith("|---"):
-            tag = "th" if header else "td"
-            body += "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells(line)) + "</tr>"
-            header = False
+    row = lambda tag, cells: "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>"  # noqa: E731
+    body = "".join("<table border=1>" + row("th", header) + "".join(row("td", r) for r in rows) + "</table>"
+                   for header, rows in tables(summary))
     (out / "index.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>aec_dist sweep</title></head><body>"
         f"<h1>Sweep {html.escape(summary['sweep_dir'])}</h1><figure><img src='training.png' width='100%'>"
         "<figcaption>Mean (line) and standard deviation (band) over seeds; dotted: 1 (sub-pixel).</figcaption>"
-        f"</figure><table border=1>{body}</table></body></html>\n")
+        f"</figure>{body}</body></html>\n")
 
 
 def main(argv: list[str] | None = None) -> int:
