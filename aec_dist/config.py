@@ -92,6 +92,8 @@ class Config:
     """Simulator worker actors, 1 CPU each."""
     mode: Literal["gradients", "learner"] = "gradients"
     """gradients: workers push gradients (the paper); learner: workers push episodes, the server computes each update."""
+    learner_device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Learner mode's torch device: auto = cuda when the cluster has a GPU (the server then reserves one), else cpu."""
     address: str = ""
     """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one; "local": embedded."""
     max_staleness: int = -1
@@ -161,6 +163,9 @@ class Config:
             Schedule(self.perturb)
         except PerturbationError as e:
             raise ConfigError(f"perturb: {e}") from None
+        if self.learner_device != "auto" and self.mode != "learner":
+            raise ConfigError(f"learner_device {self.learner_device!r} is for --mode learner (gradients mode computes "
+                              "on the workers' CPUs)")
         host, sep, port = self.grpc_address.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
             raise ConfigError(f"grpc_address must be host:port, got {self.grpc_address!r}")

@@ -150,6 +150,28 @@ def connect(address: str) -> tuple[str, str]:
     return how, getattr(ctx, "dashboard_url", "") or ""
 
 
+def with_learner_device(config: Config, node_gpus: float | None = None) -> Config:
+    """Learner mode's device, resolved: the learner runs on the launcher's node (where the
+    run directory is), so "auto" is cuda where this node has a GPU and this torch sees
+    CUDA, else cpu; "cuda" on a node without either is refused. node_gpus: this node's
+    GPUs (default: Ray's count for it)."""
+    if config.mode != "learner" or config.learner_device == "cpu":
+        return config
+    import torch
+
+    if node_gpus is None:
+        import ray
+
+        node = ray.get_runtime_context().get_node_id()
+        node_gpus = next((n["Resources"].get("GPU", 0) for n in ray.nodes() if n["NodeID"] == node), 0)
+    cuda = torch.cuda.is_available()
+    if config.learner_device == "cuda" and not (node_gpus >= 1 and cuda):
+        raise LaunchError("--learner-device cuda: " + (
+            "this node has no GPU in Ray (the learner runs on the launcher's node: launch from a GPU node)"
+            if node_gpus < 1 else f"torch {torch.__version__} sees no CUDA device (a CPU-only build?)"))
+    return config.replace(learner_device="cuda" if node_gpus >= 1 and cuda else "cpu")
+
+
 class Launcher:
     """The driver of one run: places and creates the actors, polls them (health, the
     evaluation schedule), answers the control calls, and stops them. Its state is a
@@ -181,6 +203,8 @@ class Launcher:
         from aec_dist.actors import evaluator
         from aec_dist.param_server import server
 
+        if self.reserved is None:  # (a sweep resolves its trials' device when it reserves their resources)
+            self.config = with_learner_device(self.config)
         cfg = self.config
         cpus = ray.cluster_resources().get("CPU", 0)
         learner = server.learner_cpus(cfg)
@@ -202,8 +226,9 @@ class Launcher:
             status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S if not learner
                              else max(STATUS_TIMEOUT_S, cfg.placement_timeout_s))
         except ray.exceptions.GetTimeoutError:
-            raise LaunchError(f"the learner could not start: it needs {learner} free CPU(s) on the launcher's node, "
-                              f"where the run directory is") from None
+            raise LaunchError(f"the learner could not start: it needs {learner} free CPU(s)"
+                              + (" and a free GPU" if server.learner_gpus(cfg) else "")
+                              + " on the launcher's node, where the run directory is") from None
         if learner and self.reserved is None:
             self._place_workers()
         self.run.set(status=status, status_time=time.time())
@@ -621,9 +646,13 @@ def _run(config: Config) -> int:
         run.set(state="running")
         status = run.status
         where = ("workers compute gradients" if config.mode == "gradients" else
-                 f"learner mode: the parameter server computes every update on {config.torch_threads} CPU(s)")
-        print(f"run {launcher.run_id}: {config.workers} workers ({where}), run dir {config.run_dir}, gradients in "
-              f"{resolve_precision(config.precision)} (--precision {config.precision}, as resolved on this CPU)"
+                 f"learner mode: the parameter server computes every update on {config.torch_threads} CPU(s)"
+                 + (" and a GPU" if launcher.config.learner_device == "cuda" else ""))
+        arithmetic = (f"gradients in {resolve_precision(config.precision)} (--precision {config.precision}, as "
+                      "resolved on this CPU)" if config.mode == "gradients" else
+                      f"updates on {status['learner_device']} (--precision {config.precision}, --learner-device "
+                      f"{config.learner_device})")
+        print(f"run {launcher.run_id}: {config.workers} workers ({where}), run dir {config.run_dir}, {arithmetic}"
               + (f", resumed from {status['restored_from']} at version {status['version']}"
                  if status.get("restored_from") else "")
               + f", staleness bound {status['staleness']['bound']}"

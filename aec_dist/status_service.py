@@ -88,6 +88,7 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.server_node_id, msg.server_pid = snap.get("node", ""), snap.get("pid", 0)
     msg.workers_target, msg.writer_backlog = snap.get("workers_target", 0), snap.get("writer_backlog", 0)
     msg.push_backlog, msg.mode = snap.get("push_backlog", 0.0), snap.get("mode", "")
+    msg.learner_device = snap.get("learner_device", "")
     if "perturbation" in snap:
         msg.perturbation, msg.perturbation_since = snap["perturbation"]["text"], snap["perturbation"]["since"]
     for index, w in sorted(snap["workers"].items()):

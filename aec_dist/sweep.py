@@ -127,8 +127,8 @@ def trial_config(base: Config, trial: dict, sweep_dir: Path) -> Config:
 def trial_cpus(config: Config) -> list[dict]:
     from aec_dist.param_server import server
 
-    learner = server.learner_cpus(config)
-    return [{"CPU": 1}] * config.workers + ([{"CPU": learner}] if learner else [])
+    learner, gpus = server.learner_cpus(config), server.learner_gpus(config)
+    return [{"CPU": 1}] * config.workers + ([{"CPU": learner} | ({"GPU": gpus} if gpus else {})] if learner else [])
 
 
 # --- one trial (runs in Ray Tune's trial actor) ---
@@ -446,6 +446,12 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     try:
+        try:  # the trials' learner device, resolved here: their reservations hold the GPU
+            base = launch.with_learner_device(base)
+        except launch.LaunchError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        spec = {**spec, "base": base.persistable()}
         need = max(sum(b["CPU"] for b in trial_cpus(base.replace(**t["overrides"]))) for t in spec["trials"])
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < need and not base.wait_for_nodes:

@@ -1,6 +1,13 @@
 """One update (gradients of a batch of 200) against the GEMM peak measured in the same run.
 
     python -m benchmarks.learner
+    python -m benchmarks.learner --device cuda [--seconds 30]
+
+The second form measures learner mode's update path on a device (the parameter
+server's: gather the batch from a worker's mirror, weights to the device, the
+gradient, Adam on the CPU) and a simulator worker's episode on one CPU core of the
+same machine: updates/s, and how many workers one learner on that device can feed.
+`--device cpu` runs the same path on the CPU (with --threads).
 
 The update's GEMM work is counted exactly from the layer sizes (SPEC §6: ~21 GFLOP,
 forward and backward of the four patch autoencoders; the critics add ~1 %, not
@@ -10,14 +17,19 @@ count and precision.
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
 
 import numpy as np
 import torch
 
+from aec_dist.config import Config
+from aec_dist.learner.agent import Agent, play_episode
 from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
-from aec_dist.learner.update import compute_gradients
+from aec_dist.learner.replay import ReplayBuffer
+from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
+from aec_dist.sim.env import BinocularHeadEnv
 from benchmarks.common import write_result
 
 BATCH = 200
@@ -105,7 +117,78 @@ def bf16_difference(net, rng: np.random.Generator) -> dict:
             "magno_loss_relative": float(np.mean(loss))}
 
 
+def learner_path(device: str, seconds: float = 30.0, threads: int = 1) -> dict:
+    """Learner mode's update path on `device` for `seconds`, and a simulator worker's
+    episodes/s on one CPU core: a worker's buffer of real transitions first (its episodes
+    timed, with the acting weights on the CPU as a worker has them)."""
+    if device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device cuda: torch {torch.__version__} sees no CUDA device")
+    config = Config(seed=0, mode="learner", learner_device=device)
+    precision = resolve_precision(config.precision, device)
+    torch.set_num_threads(1)
+    env = BinocularHeadEnv(config)
+    net, weights = init_weights(0)
+    agent, rng = Agent(net), np.random.default_rng(0)
+    mirror = ReplayBuffer(config.buffer_size, patches=True)
+    episode_s = []
+    while len(mirror) < config.buffer_size:
+        start = time.perf_counter()
+        ep = play_episode(env, agent, rng, epsilon=config.epsilon, reward_kind=config.reward,
+                          reward_scale=config.reward_scale)
+        episode_s.append(time.perf_counter() - start)
+        mirror.add(ep.magno, ep.actions, ep.rewards)
+    env.close()
+    torch.set_num_threads(threads)
+    learner = init_weights(0)[0].to(device)
+    flat = weights.flat.copy()
+    adam = Adam(learner.n_params, learner.n_ae_params, config.ae_lr, config.critic_lr)
+    parts: dict[str, list[float]] = {"gather_s": [], "update_s": [], "adam_s": []}
+
+    def step() -> None:
+        t0 = time.perf_counter()
+        batch = mirror.gather(*mirror.draw(rng, config.batch_size))
+        t1 = time.perf_counter()
+        learner.set_flat(flat)
+        gradient, _ = compute_gradients(learner, batch, precision)  # back on the CPU: synchronised
+        t2 = time.perf_counter()
+        adam.step(flat, gradient)
+        t3 = time.perf_counter()
+        for key, t in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
+            parts[key].append(t)
+
+    for _ in range(3):  # warm-up (CUDA context, kernels, allocator)
+        step()
+    for values in parts.values():
+        values.clear()
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+    elapsed = time.perf_counter() - start
+    updates_per_s = len(parts["update_s"]) / elapsed
+    worker_rate = 1.0 / statistics.mean(episode_s[5:])
+    name = torch.cuda.get_device_name() if device == "cuda" else "cpu"
+    return {"device": device, "device_name": name, "precision": precision, "threads": threads,
+            "updates": len(parts["update_s"]), "seconds": elapsed, "updates_per_s": updates_per_s,
+            **{f"{k}_median": statistics.median(v) for k, v in parts.items()},
+            "worker_episodes_per_s": worker_rate, "workers_fed": updates_per_s / worker_rate}
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="",
+                        help="measure learner mode's update path on this device (default: the CPU update table)")
+    parser.add_argument("--seconds", type=float, default=30.0, help="with --device: how long to run the learner")
+    parser.add_argument("--threads", type=int, default=1, help="with --device: torch threads of the learner")
+    args = parser.parse_args()
+    if args.device:
+        r = learner_path(args.device, args.seconds, args.threads)
+        print(f"learner on {r['device_name']} ({r['precision']}, {r['threads']} thread(s)): {r['updates_per_s']:.1f} "
+              f"updates/s over {r['updates']} updates (median gather {r['gather_s_median'] * 1e3:.1f} ms, update "
+              f"{r['update_s_median'] * 1e3:.1f} ms, Adam {r['adam_s_median'] * 1e3:.2f} ms); a simulator worker on "
+              f"one CPU core {r['worker_episodes_per_s']:.2f} episodes/s: one learner feeds {r['workers_fed']:.1f} "
+              "workers")
+        print("wrote", write_result(f"learner-path-{args.device}", r))
+        return
     result = run()
     print(f"update on a batch of {BATCH}: {result['update_gflop']:.1f} GFLOP of autoencoder GEMMs")
     for t, row in result["by_threads"].items():

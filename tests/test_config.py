@@ -121,3 +121,9 @@ def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
 def test_a_bound_below_twice_the_workers_warns():
     assert "expect some gradients dropped as stale" in staleness_warning(10, 12)
     assert staleness_warning(-1, 12) == staleness_warning(24, 12) == staleness_warning(0, 1) == ""
+
+
+def test_a_learner_device_outside_learner_mode_is_refused():
+    with pytest.raises(ConfigError, match="learner_device 'cuda' is for --mode learner"):
+        Config(learner_device="cuda")
+    assert Config(mode="learner", learner_device="cuda").learner_device == "cuda"

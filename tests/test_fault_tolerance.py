@@ -82,6 +82,9 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
     # Ray's restart record counts the server's restart; the workers told it theirs.
     assert carried_on["workers"][0]["restarts"] == 1 and carried_on["workers"][1]["restarts"] == 0
     assert carried_on["node"] == before["node"]  # pinned to the launcher's node
+    # the restarted learner computes where the first one did (no GPU here: the CPU)
+    assert carried_on["learner_device"] == before["learner_device"]
+    assert before["learner_device"] == ("" if before["mode"] == "gradients" else "cpu bf16")
 
 
 def test_sigint_checkpoints_and_exits_cleanly(run):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from aec_dist.config import Config, staleness_bound
+from aec_dist.launch import LaunchError, with_learner_device
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
@@ -114,17 +115,53 @@ def test_resume_continues_versions_and_counters(tmp_path):
 
 def test_a_learner_mode_run_learns(tmp_path):
     """Workers push episodes, the learner computes every update (real batches of 200):
-    the autoencoders' and critics' losses fall within 120 episodes. (The test error only
-    falls below the untrained policy's after ~1 500 episodes, as in gradients mode.)"""
-    out = launch(["--workers", "1", "--mode", "learner", "--episodes", "120", "--eval-every", "0", "--eval-stimuli",
-                  "1", "--seed", "3", "--no-tensorboard", "--run-dir", "run"], cwd=tmp_path, timeout=400)
+    within 200 episodes the losses fall and the test error falls below that of the run's
+    own random initial weights (seed 1, the default: 10.1 / 5.0 / 20.0 px on 4 stimuli,
+    its untrained policy drives the eyes to their limits). (Not so for every seed: seed
+    3's untrained policy scores 3.0 / 4.3 / 3.9, below a trained one's until ~1 500
+    episodes, in either mode.)"""
+    from aec_dist.learner.agent import Agent
+    from aec_dist.learner.evaluation import test_error
+    from aec_dist.learner.networks import init_weights
+    from aec_dist.sim.env import BinocularHeadEnv
+
+    out = launch(["--workers", "1", "--mode", "learner", "--episodes", "200", "--eval-every", "0", "--eval-stimuli",
+                  "4", "--seed", "1", "--no-tensorboard", "--run-dir", "run"], cwd=tmp_path, timeout=400)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
-    applied = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if r.get("applied")]
-    assert len(applied) == 120 and all(r["perf/staleness"] == 0 for r in applied)  # never stale
+    assert "updates on cpu " in out.stdout  # no GPU here: --learner-device auto resolves to the CPU
+    records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
+    applied = [r for r in records if r.get("applied")]
+    assert len(applied) == 200 and all(r["perf/staleness"] == 0 for r in applied)  # never stale
     assert all("perf/learner_update_s" in r and "perf/queue_s" in r and "perf/acting_lag" in r for r in applied)
     assert not any("perf/gradient_s" in r for r in applied)  # no gradient computed on the worker
+    trained = [r for r in records if "errors/test_pan" in r][-1]
+    env = BinocularHeadEnv(Config(seed=1, eval_stimuli=4))
+    untrained = test_error(env, Agent(init_weights(1)[0]), n_stimuli=4)
+    env.close()
+    joints = ("pan", "tilt", "vergence")
+    assert trained["eval/version"] == 200
+    assert sum(trained[f"errors/test_{j}"] for j in joints) < sum(untrained[j] for j in joints), (trained, untrained)
+    assert trained["errors/test_vergence"] < untrained["vergence"], (trained, untrained)
     for loss, factor in (("losses/ae_magno", 0.6), ("losses/ae_parvo", 0.6), ("losses/critic_vergence", 0.8)):
         first = np.mean([r[loss] for r in applied[:20]])
         last = np.mean([r[loss] for r in applied[-20:]])
         assert last < factor * first, (loss, first, last)
+
+
+def test_the_learner_device_is_resolved_for_the_launchers_node():
+    """auto: cuda only where the node has a GPU in Ray and torch sees CUDA; cuda where
+    either is missing: refused, saying which."""
+    import torch
+
+    learner = Config(mode="learner")
+    assert with_learner_device(learner, node_gpus=0).learner_device == "cpu"
+    assert with_learner_device(Config(), node_gpus=1).learner_device == "auto"  # gradients mode: no learner
+    assert with_learner_device(learner.replace(learner_device="cpu"), node_gpus=1).learner_device == "cpu"
+    with pytest.raises(LaunchError, match="this node has no GPU in Ray"):
+        with_learner_device(learner.replace(learner_device="cuda"), node_gpus=0)
+    cuda = torch.cuda.is_available()
+    assert with_learner_device(learner, node_gpus=1).learner_device == ("cuda" if cuda else "cpu")
+    if not cuda:  # this machine: Ray counting a GPU that this torch cannot use
+        with pytest.raises(LaunchError, match="sees no CUDA device"):
+            with_learner_device(learner.replace(learner_device="cuda"), node_gpus=1)

@@ -32,12 +32,14 @@ COMPUTE_DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 @functools.cache
-def resolve_precision(precision: str) -> str:
+def resolve_precision(precision: str, device: str = "cpu") -> str:
     """"auto" -> "bf16" on a CPU with native bf16 products (AMX or AVX512-BF16: there the
     update is ~2x faster and learns the same, benchmarks/results/learning), else "fp32"
-    (emulated bf16 is slower than fp32)."""
+    (emulated bf16 is slower than fp32); on a CUDA device, "bf16" where it has bf16."""
     if precision != "auto":
         return precision
+    if device == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     try:
         native = torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported()
     except AttributeError:  # a torch without these probes: stay safe
@@ -98,12 +100,12 @@ class FoldedAutoencoder:
         self.code = code
         self.w1t = (w1 / PIXEL).t().to(dtype)
         self.b1 = (b1 - w1.sum(1)).to(dtype)
-        w2o = torch.cat([w2, torch.zeros(1, hidden)])  # (code + 1, hidden)
+        w2o = torch.cat([w2, w2.new_zeros(1, hidden)])  # (code + 1, hidden)
         self.w2o = w2o.to(dtype)  # for the backward
         self.w2ot = w2o.t().to(dtype)
-        self.b2o = torch.cat([b2, torch.ones(1)]).to(dtype)
+        self.b2o = torch.cat([b2, b2.new_ones(1)]).to(dtype)
         self.neg_w3ot = torch.cat([w3, (b3 + 1)[:, None]], dim=1).mul_(-PIXEL).t().contiguous().to(dtype)
-        self.w3o = torch.cat([w3, torch.zeros(w3.shape[0], 1)], dim=1).to(dtype)  # (K, code + 1), backward
+        self.w3o = torch.cat([w3, w3.new_zeros(w3.shape[0], 1)], dim=1).to(dtype)  # (K, code + 1), backward
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (N, K) pixel patches -> [codes | 1] (N, code + 1), err (N, K)."""
@@ -120,12 +122,13 @@ class _GradientSums:
     def __init__(self, ae: PatchAutoencoder, dtype: torch.dtype):
         self.folded = FoldedAutoencoder(ae, dtype)
         hidden, k = ae.enc1.weight.shape
-        self.g1 = torch.zeros(hidden, k)
-        self.s1 = torch.zeros(hidden)
-        self.g2 = torch.zeros(self.folded.code + 1, hidden)
-        self.s2 = torch.zeros(self.folded.code + 1)
-        self.g3 = torch.zeros(self.folded.code + 1, k)
-        self.squares = torch.zeros((), dtype=torch.float64)
+        zeros = functools.partial(torch.zeros, device=ae.enc1.weight.device)  # the net's device
+        self.g1 = zeros(hidden, k)
+        self.s1 = zeros(hidden)
+        self.g2 = zeros(self.folded.code + 1, hidden)
+        self.s2 = zeros(self.folded.code + 1)
+        self.g3 = zeros(self.folded.code + 1, k)
+        self.squares = zeros((), dtype=torch.float64)
         self.elements = 0
 
     def add(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -224,15 +227,21 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
     optionally patches (2, B, 49, 768) uint8 (`pixel_patches` of magno, which the replay
     buffer keeps: then they are not cut again) and counts (B,) int: how often each
     transition was drawn (the buffer draws with replacement and sends each distinct one
-    once: the losses are the means over all draws, computed on ~9 % fewer rows)."""
-    dtype = COMPUTE_DTYPE[resolve_precision(precision)]
+    once: the losses are the means over all draws, computed on ~9 % fewer rows).
+
+    It runs on the net's device (a learner's GPU: its patches go there as uint8, 15 MB
+    for 200 samples); the gradient comes back to the CPU."""
+    device = next(net.parameters()).device
+    dtype = COMPUTE_DTYPE[resolve_precision(precision, device.type)]
     patches = batch.get("patches")
     patches = pixel_patches(batch["magno"]) if patches is None else torch.as_tensor(patches)
+    patches = patches.to(device)
     b = patches.shape[1]
     counts = batch.get("counts")
-    repeated = counts is not None and bool((np.asarray(counts) != 1).any())
-    row_weight = (torch.as_tensor(counts).to(dtype).repeat_interleave(GRID * GRID)[:, None]
-                  if repeated else None)
+    # a copy: counts may be a read-only array from Ray's object store (torch warns on those)
+    counts = None if counts is None else torch.tensor(np.asarray(counts), device=device)
+    repeated = counts is not None and bool((counts != 1).any())
+    row_weight = counts.to(dtype).repeat_interleave(GRID * GRID)[:, None] if repeated else None
     sums = {name: _GradientSums(ae, dtype) for name, ae in net.ae.items()}
     code_chunks: dict[str, list[torch.Tensor]] = {name: [] for name in net.ae}
     for start in range(0, b, CHUNK):
@@ -253,14 +262,14 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
             codes[pathway].append(torch.cat(code_chunks[name]).reshape(b, GRID * GRID, -1))
         metrics[f"losses/ae_{pathway}"] = (metrics[f"losses/ae_{pathway}_fine"]
                                            + metrics[f"losses/ae_{pathway}_coarse"]) / 2
-    actions = torch.from_numpy(batch["actions"])
-    rewards = torch.from_numpy(batch["rewards"])
+    actions = torch.as_tensor(batch["actions"], device=device)
+    rewards = torch.as_tensor(batch["rewards"], device=device)
     critic_loss = []
     # The critics' products in the compute dtype too (autocast casts their weights; the
     # codes already are); the Huber loss in fp32.
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
         q_by_joint = q_values(net, codes)
-    draws = torch.as_tensor(counts, dtype=torch.float32) if repeated else None
+    draws = counts.float() if repeated else None
     for i, (joint, q) in enumerate(q_by_joint.items()):
         taken = q.float().gather(1, actions[:, i:i + 1]).squeeze(1)
         if draws is None:
@@ -273,7 +282,7 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
     critic_grads = torch.autograd.grad(sum(critic_loss), critic_params)
     flat = torch.cat([g.reshape(-1) for name in net.ae for g in grads[name]]
                      + [g.reshape(-1) for g in critic_grads])
-    return flat.numpy(), metrics
+    return flat.cpu().numpy(), metrics
 
 
 class Adam:

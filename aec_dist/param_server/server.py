@@ -42,7 +42,7 @@ from aec_dist.interfaces import Push, PushReply, Status, WeightsTag
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, compute_gradients
+from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
 from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.sim.head import JOINTS
@@ -70,7 +70,15 @@ class ParameterServer:
         self.incarnation = uuid.uuid4().hex[:8]
         self.started = time.time()
         self._lock = threading.RLock()
-        self.net = net = AECNet()  # the learner's (learner mode); its layout for checkpoints
+        # learner mode's device: the launcher resolves "auto" (and reserves the GPU); a server
+        # made without one computes on the CPU. Weights and Adam stay on the CPU (Adam is
+        # 0.75 ms here): the device computes the gradient only.
+        device = config.learner_device if config.mode == "learner" and config.learner_device != "auto" else "cpu"
+        if device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("learner_device cuda: torch in the parameter server sees no CUDA device "
+                               f"(torch {torch.__version__}: a CPU-only build?)")
+        self.device = torch.device(device)
+        self.net = net = AECNet().to(self.device)  # the learner's (learner mode); its layout for checkpoints
         self.layout = net.layout
         self.adam = Adam(net.n_params, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DROP_REASONS},
@@ -458,11 +466,18 @@ class ParameterServer:
             "writer_backlog": self._outbox.qsize() if self._outbox is not None else 0,
             # Little's law: pushes waiting = their mean wait x the rate they are taken at
             "push_backlog": latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"], "mode": self.config.mode,
+            "learner_device": self.learner_device(),
             "perturbation": self._perturbation_status(counters["episodes"]),
             "tests": last_test,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
             "started": self.started,
         }
+
+    def learner_device(self) -> str:
+        """"cpu bf16", "cuda bf16", ...: where and how the learner computes; "" in gradients mode."""
+        if self.config.mode != "learner":
+            return ""
+        return f"{self.device.type} {resolve_precision(self.config.precision, self.device.type)}"
 
     @ray.method(concurrency_group="control")
     def curves(self, max_points: int = 500) -> dict[str, list]:
@@ -534,6 +549,12 @@ def learner_cpus(config: Config) -> int:
     return config.torch_threads if config.mode == "learner" else 0
 
 
+def learner_gpus(config: Config) -> int:
+    """The GPU the learner reserves: one with learner_device cuda (the launcher resolves
+    "auto" to cuda where its node has a GPU and torch sees CUDA)."""
+    return 1 if config.mode == "learner" and config.learner_device == "cuda" else 0
+
+
 def create(config: Config, run_id: str, resume: str, node_id: str, background_writes: bool = True,
            publish_interval_s: float | None = None, bundle: tuple | None = None):
     """The named, restartable actor, pinned to the launcher's node (where the run
@@ -549,7 +570,8 @@ def create(config: Config, run_id: str, resume: str, node_id: str, background_wr
     where = (PlacementGroupSchedulingStrategy(bundle[0], placement_group_bundle_index=bundle[1]) if bundle
              else NodeAffinitySchedulingStrategy(node_id=node_id, soft=False))
     return actor_class.options(
-        name=actor_name(run_id), num_cpus=learner_cpus(config), max_restarts=-1, max_task_retries=-1,
+        name=actor_name(run_id), num_cpus=learner_cpus(config), num_gpus=learner_gpus(config),
+        max_restarts=-1, max_task_retries=-1,
         scheduling_strategy=where,
     ).remote(config, run_id, resume, background_writes, publish_interval_s)
 
