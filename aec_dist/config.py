@@ -102,6 +102,8 @@ class Config:
     """With more workers than free CPUs, wait placement_timeout_s for nodes to join (autoscaling) instead of refusing."""
     placement_timeout_s: float = 60.0
     """Seconds to wait for the workers' CPUs to be reserved (at start and on a resize)."""
+    shards: int = 1
+    """Parameter-server shards (gradients mode): >1 splits the weights and Adam over this many actors (1..7 parts)."""
     wire: Literal["fp32", "bf16"] = "fp32"
     """Gradient encoding on the way to the server: bf16 halves the 4.5 MB of each push (rounded to nearest)."""
     max_gradient: float = 1e6
@@ -163,6 +165,10 @@ class Config:
             Schedule(self.perturb)
         except PerturbationError as e:
             raise ConfigError(f"perturb: {e}") from None
+        if not 1 <= self.shards <= 7:
+            raise ConfigError(f"shards must be in 1..7 (the network's parts: 4 autoencoders, 3 critics), got {self.shards}")
+        if self.shards > 1 and self.mode != "gradients":
+            raise ConfigError("shards > 1 is for --mode gradients (in learner mode one learner computes every update)")
         if self.learner_device != "auto" and self.mode != "learner":
             raise ConfigError(f"learner_device {self.learner_device!r} is for --mode learner (gradients mode computes "
                               "on the workers' CPUs)")

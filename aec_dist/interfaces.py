@@ -44,6 +44,12 @@ class Push:
     ReplayBuffer.draw gives it (distinct slots, counts), after adding this episode."""
     sent_at: float = 0.0
     """Unix time the worker sent it (the server reports how long pushes wait)."""
+    gradient_refs: list | None = None
+    """With --shards K > 1 (gradient None): the gradient's K span slices, each an ObjectRef
+    in the worker's object store, in span order (each shard fetches its own)."""
+    gradient_max: float = 0.0
+    """With --shards K > 1: the gradient's largest magnitude (NaN or inf if not finite),
+    for the server's checks, which no longer see the gradient itself."""
 
 
 @dataclass

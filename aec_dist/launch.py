@@ -645,7 +645,8 @@ def _run(config: Config) -> int:
         launcher.start()
         run.set(state="running")
         status = run.status
-        where = ("workers compute gradients" if config.mode == "gradients" else
+        where = ("workers compute gradients" + (f"; weights and Adam in {config.shards} shards" if config.shards > 1
+                                                 else "") if config.mode == "gradients" else
                  f"learner mode: the parameter server computes every update on {config.torch_threads} CPU(s)"
                  + (" and a GPU" if launcher.config.learner_device == "cuda" else ""))
         arithmetic = (f"gradients in {resolve_precision(config.precision)} (--precision {config.precision}, as "

@@ -38,6 +38,7 @@ def table(s: pb.Status) -> str:
         f"staleness mean {s.staleness.mean:.2f}, max {s.staleness.max} (bound {s.staleness.bound})   "
         f"server restarts {s.server_restarts} (node {s.server_node_id[:12] or '-'})   workers {s.workers_target}"
         + (f"   learner backlog {s.push_backlog:.1f} ({s.learner_device})" if s.mode == "learner" else "")
+        + (f"   shard versions {', '.join(map(str, s.shard_versions))}" if s.shard_versions else "")
         + (f"   perturbation {s.perturbation} since episode {s.perturbation_since}"
            if s.perturbation not in ("", "none") else ""),
     ]

@@ -89,6 +89,7 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.workers_target, msg.writer_backlog = snap.get("workers_target", 0), snap.get("writer_backlog", 0)
     msg.push_backlog, msg.mode = snap.get("push_backlog", 0.0), snap.get("mode", "")
     msg.learner_device = snap.get("learner_device", "")
+    msg.shard_versions.extend(shard["version"] for shard in snap.get("shards", []))
     if "perturbation" in snap:
         msg.perturbation, msg.perturbation_since = snap["perturbation"]["text"], snap["perturbation"]["since"]
     for index, w in sorted(snap["workers"].items()):

@@ -141,7 +141,7 @@ def learner_path(device: str, seconds: float = 30.0, threads: int = 1) -> dict:
     torch.set_num_threads(threads)
     learner = init_weights(0)[0].to(device)
     flat = weights.flat.copy()
-    adam = Adam(learner.n_params, learner.n_ae_params, config.ae_lr, config.critic_lr)
+    adam = Adam(learner.sizes, learner.n_ae_params, config.ae_lr, config.critic_lr)
     parts: dict[str, list[float]] = {"gather_s": [], "update_s": [], "adam_s": []}
 
     def step() -> None:

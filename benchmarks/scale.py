@@ -1,7 +1,7 @@
 """Load test of the real parameter server at scale (issue 14).
 
     python -m benchmarks.scale [--workers 4,8,16,32,64] [--cycle-s 0.16] [--seconds 20]
-                               [--servers background,inline] [--wire fp32,bf16]
+                               [--servers background,inline,sharded] [--shards 3] [--wire fp32,bf16]
 
 The real ParameterServer actor (real settings: JSONL, TensorBoard, Ray metrics, a
 checkpoint every 500 updates) against N simulated workers, several per process
@@ -54,17 +54,19 @@ def default_cycle_s() -> float:
 class Generator:
     """Simulated workers, one thread each, against the server named `server_name`."""
 
-    def __init__(self, server_name: str, wire: str):
+    def __init__(self, server_name: str, wire: str, shards: int = 1):
         import ray
 
         from aec_dist.learner.networks import AECNet
         from aec_dist.param_server.server import encode_gradient
+        from aec_dist.param_server.shard import shard_spans
 
         self.server = ray.get_actor(server_name)
         n = AECNet().n_params
         rng = np.random.default_rng(0)
         self.base = encode_gradient((rng.standard_normal(n) * 1e-6).astype(np.float32), wire)
         self.magno = rng.integers(0, 256, (10, 2, 12, 32, 32), dtype=np.uint8)
+        self.spans = shard_spans(shards) if shards > 1 else []  # a slice for each shard, as a worker puts them
         self.stats: dict[int, dict] = {}
 
     def pid(self) -> int:
@@ -82,6 +84,7 @@ class Generator:
         import ray
 
         from aec_dist.interfaces import Push
+        from aec_dist.param_server.shard import fetch_weights
 
         stats = self.stats[index] = {"pushes": [], "fetches": 0, "latencies": []}
         tag, pending = None, None
@@ -91,7 +94,7 @@ class Generator:
             t0 = time.perf_counter()
             latest, ref = ray.get(self.server.latest.remote())
             if tag is None or latest.incarnation != tag.incarnation or latest.version > tag.version:
-                ray.get(ref[0])  # the 4.5 MB fetch a real worker makes
+                fetch_weights(ref)  # the 4.5 MB fetch a real worker makes (from each shard, sharded)
                 stats["fetches"] += 1
                 tag = latest
             time.sleep(max(0.0, cycle_s - (time.perf_counter() - t0)))  # playing and computing
@@ -99,9 +102,11 @@ class Generator:
                 ray.get(pending)
             gradient = self.base.copy()  # a fresh array each time: serialisation is paid
             gradient[rng.integers(gradient.size)] += 1
-            push = Push(worker=index, base=tag, gradient=gradient, magno=self.magno.copy(),
+            sharded = ({"gradient_refs": [ray.put(gradient[lo:hi]) for lo, hi in self.spans], "gradient_max": 1.0}
+                       if self.spans else {})
+            push = Push(worker=index, base=tag, gradient=None if self.spans else gradient, magno=self.magno.copy(),
                         actions=rng.integers(0, 11, (10, 3)), rewards=rng.standard_normal((10, 3), np.float32),
-                        summary={"losses/ae_magno_fine": 0.1, "errors/train_pan": 1.0})
+                        summary={"losses/ae_magno_fine": 0.1, "errors/train_pan": 1.0}, **sharded)
             sent = time.perf_counter()
             pending = self.server.push.remote(push)
             pending.future().add_done_callback(
@@ -111,7 +116,7 @@ class Generator:
             ray.get(pending)
 
 
-def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float) -> dict:
+def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, shards: int = 3) -> dict:
     import ray
 
     from aec_dist.learner.networks import AECNet
@@ -119,22 +124,25 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float) -> 
 
     with tempfile.TemporaryDirectory() as tmp:
         run_id = uuid.uuid4().hex[:8]
-        config = Config(run_dir=tmp, workers=n, episodes=0, wire=wire)  # the defaults: logs, TB, checkpoints
-        today = variant == "background"
+        shards = shards if variant == "sharded" else 1
+        # the defaults: logs, TB, checkpoints
+        config = Config(run_dir=tmp, workers=n, episodes=0, wire=wire, shards=shards)
+        today = variant in ("background", "sharded")
         server = ps.create(config, run_id, "", ray.get_runtime_context().get_node_id(), background_writes=today,
                            publish_interval_s=None if today else 0.0)
         status = ray.get(server.status.remote())
         generator_class = ray.remote(num_cpus=0)(Generator)
         k = min(n, GENERATORS_MAX)
-        generators = [generator_class.remote(ps.actor_name(run_id), wire) for _ in range(k)]
+        generators = [generator_class.remote(ps.actor_name(run_id), wire, shards) for _ in range(k)]
         pids = ray.get([g.pid.remote() for g in generators])
+        server_pids = [status["pid"], *(shard["pid"] for shard in status["shards"])]  # the shards' CPU counts too
         runs = [g.run.remote(list(range(i, n, k)), cycle_s, WARMUP_S + seconds) for i, g in enumerate(generators)]
         time.sleep(WARMUP_S)
         t1, s1 = time.time(), ray.get(server.status.remote())
-        c1 = proc_cpu_s(status["pid"]), sum(proc_cpu_s(p) for p in pids)
+        c1 = sum(proc_cpu_s(p) for p in server_pids), sum(proc_cpu_s(p) for p in pids)
         time.sleep(seconds)
         t2, s2 = time.time(), ray.get(server.status.remote())
-        c2 = proc_cpu_s(status["pid"]), sum(proc_cpu_s(p) for p in pids)
+        c2 = sum(proc_cpu_s(p) for p in server_pids), sum(proc_cpu_s(p) for p in pids)
         stats = {i: v for part in ray.get(runs) for i, v in part.items()}
         ray.get(server.close.remote())
         ray.kill(server)
@@ -153,7 +161,7 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float) -> 
     push_bytes = weights_bytes // (2 if wire == "bf16" else 1) + 10 * 2 * 12 * 32 * 32 + 10 * 3 * (8 + 4)
     handled = applied + sum(drops.values())
     return {
-        "workers": n, "server": variant, "wire": wire, "cycle_s": cycle_s, "seconds": dt,
+        "workers": n, "server": variant, "shards": shards, "wire": wire, "cycle_s": cycle_s, "seconds": dt,
         "offered_per_s": n / cycle_s, "pushed_per_s": pushes / dt, "applied_per_s": applied / dt,
         "applied_fraction": applied / handled if handled else 0.0,
         "rate_fraction": applied / dt / (n / cycle_s),
@@ -203,10 +211,12 @@ def main() -> None:
     parser.add_argument("--workers", default="4,8,16,32,64", help="comma-separated worker counts")
     parser.add_argument("--cycle-s", type=float, default=None, help="one worker cycle (default: measured)")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per point (after 5 s warm-up)")
-    parser.add_argument("--servers", default="background,inline",
+    parser.add_argument("--servers", default="background,inline,sharded",
                         help="server variants: background (the default server: writes off the gradient path, "
                              "versions published at most as often as a put takes), inline (the server before issue "
-                             "14: writes on the gradient path, every version published)")
+                             "14: writes on the gradient path, every version published), sharded (the default "
+                             "server with --shards shards)")
+    parser.add_argument("--shards", type=int, default=3, help="shards of the sharded variant (default 3)")
     parser.add_argument("--wire", default="fp32,bf16", help="gradient encodings to measure (with the first server)")
     parser.add_argument("--out", default="scale", help="result name under benchmarks/results/")
     args = parser.parse_args()
@@ -227,7 +237,7 @@ def main() -> None:
               f"{'stale mean/p99':>14} {'latency p50/p99 ms':>18} {'server':>6} {'gen':>5} {'MB/s in/out':>12}")
         for server_variant, wire in variants:
             for n in counts:
-                r = measure(n, server_variant, wire, cycle_s, args.seconds)
+                r = measure(n, server_variant, wire, cycle_s, args.seconds, args.shards)
                 rows.append(r)
                 lat = (f"{r['push_latency_ms_p50']:.0f}/{r['push_latency_ms_p99']:.0f}"
                        if r["push_latency_ms_p50"] is not None else "-")

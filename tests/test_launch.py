@@ -61,12 +61,15 @@ def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(
         assert "cannot place 1 workers: the cluster has 0 CPUs" in out.stderr, out.stderr
 
 
-@pytest.mark.parametrize("mode", ["gradients", "learner"])
+@pytest.mark.parametrize("mode", ["gradients", "learner", "gradients-3-shards"])
 def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, mode):
     """The synchronous limit of the asynchronous scheme: bit-identical weights, whether the
-    worker computes the gradient or the learner does (on the batch the worker drew)."""
+    worker computes the gradient or the learner does (on the batch the worker drew), and
+    with the weights and Adam split over three shards."""
+    mode, _, shards = mode.partition("-")
     flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
-             "--mode", mode, "--precision", "fp32", "--run-dir", "run", *tiny()]
+             "--mode", mode, "--shards", shards.split("-")[0] or "1", "--precision", "fp32", "--run-dir", "run",
+             *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     distributed = checkpoint.load(tmp_path / "run")
@@ -89,6 +92,7 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
     (["--resume", "truncated.pt"], 2, "truncated.pt is not a readable checkpoint (corrupt or truncated)"),
     (["--stimuli", "empty"], 2, "holds no images"),
     (["--workers", "0"], 2, "workers must be > 0"),
+    (["--shards", "9"], 2, "shards must be in 1..7"),
     (["--reward", "newest"], 2, "invalid choice"),
 ])
 def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):

@@ -17,6 +17,7 @@ from aec_dist.config import Config
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
 from aec_dist.learner.networks import AECNet
+from aec_dist.param_server.shard import fetch_weights
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
 
@@ -35,7 +36,7 @@ class Evaluator:
         start = time.perf_counter()
         episode = ray.get(self.server.status.remote())["counters"]["episodes"]
         tag, ref = ray.get(self.server.latest.remote())
-        self.net.set_flat(ray.get(ref[0]).flat)
+        self.net.set_flat(fetch_weights(ref))
         cfg = self.config
         perturbation = self.schedule.index_at(episode)  # the head as the workers have it now
         self.env.set_perturbation(self.schedule.state(perturbation))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
 import ray
 import torch
 
@@ -29,6 +30,7 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
 from aec_dist.param_server.server import encode_gradient
+from aec_dist.param_server.shard import fetch_weights, shard_spans
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
 
@@ -42,6 +44,7 @@ class SimulatorWorker:
         self.net = AECNet()
         self.agent = Agent(self.net)
         self.learner_mode = config.mode == "learner"
+        self.spans = shard_spans(config.shards) if config.shards > 1 else []  # --shards: a slice each
         # in learner mode the buffer only draws batches (the learner gathers them from its mirror)
         self.buffer = ReplayBuffer(config.buffer_size, patches=not self.learner_mode)
         self.restarts = 0  # as the server counts them: a new process cannot know
@@ -68,7 +71,7 @@ class SimulatorWorker:
         restarted = self.tag is not None and tag.incarnation != self.tag.incarnation
         if self.tag is None or restarted or tag.version > self.tag.version:
             try:
-                self.net.set_flat(ray.get(ref[0]).flat)
+                self.net.set_flat(fetch_weights(ref))
             except ray.exceptions.ObjectLostError:  # its owner, the server, died (e.g. with its node):
                 return  # keep these weights; the restarted server's come with the next reply
             self.tag = tag
@@ -117,11 +120,15 @@ class SimulatorWorker:
             self.buffer.add(episode.magno, episode.actions, episode.rewards)
             t1 = time.perf_counter()
             if self.learner_mode:  # the learner computes the update on the batch drawn here
-                grad, metrics, drawn = None, {}, self.buffer.draw(self.rng, cfg.batch_size)
+                grad, metrics, drawn, sharded = None, {}, self.buffer.draw(self.rng, cfg.batch_size), {}
             else:
                 grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size),
                                                   cfg.precision)
-                grad, drawn = encode_gradient(grad, cfg.wire), None
+                encoded, drawn, sharded = encode_gradient(grad, cfg.wire), None, {}
+                if self.spans:  # each shard fetches its slice from this process's object store
+                    sharded = {"gradient_refs": [ray.put(encoded[lo:hi]) for lo, hi in self.spans],
+                               "gradient_max": float(np.abs(grad).max())}
+                grad = None if self.spans else encoded
             t2 = time.perf_counter()
             if not self._settle(pending, adopt=False):
                 return played
@@ -137,7 +144,7 @@ class SimulatorWorker:
             pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,
                                                    magno=episode.magno, actions=episode.actions,
                                                    rewards=episode.rewards, summary=summary, batch=drawn,
-                                                   sent_at=time.time()))
+                                                   sent_at=time.time(), **sharded))
             self._push_cpu_s = time.process_time() - cpu0
             played += 1
 

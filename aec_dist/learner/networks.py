@@ -76,8 +76,8 @@ class AECNet(nn.Module):
         self.critic = nn.ModuleDict({j: Critic(CODE[CRITIC_PATHWAY[j]], CRITIC_FILTERS[j])
                                      for j in ("pan", "tilt", "vergence")})
         self.layout = [(name, tuple(p.shape)) for name, p in self.named_parameters()]
-        sizes = [p.numel() for p in self.parameters()]
-        self.n_params = sum(sizes)
+        self.sizes = [p.numel() for p in self.parameters()]  # the flat vector's tensors, in order
+        self.n_params = sum(self.sizes)
         self.n_ae_params = sum(p.numel() for p in self.ae.parameters())
 
     def get_flat(self) -> np.ndarray:

@@ -35,7 +35,7 @@ class Trainer:
         self.flat = weights.flat
         self.version = 0
         self.episodes = 0
-        self.adam = Adam(self.net.n_params, self.net.n_ae_params, config.ae_lr, config.critic_lr)
+        self.adam = Adam(self.net.sizes, self.net.n_ae_params, config.ae_lr, config.critic_lr)
         self.buffer = ReplayBuffer(config.buffer_size, patches=True)
         self.rng = worker_rng(config.seed, 0)  # the same stream as distributed worker 0
         self.env = BinocularHeadEnv(config)

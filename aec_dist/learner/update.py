@@ -287,17 +287,32 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
 
 class Adam:
     """torch.optim.Adam(fused=True) on the flat parameter vector, with two learning-rate
-    groups (autoencoders, critics): torch's fused CPU kernel, one pass over the four
-    vectors (0.75 ms for 1.1 M parameters here, where the single-tensor path's eight
-    passes took 3.9 ms), bit for bit what torch.optim.Adam(fused=True) computes."""
+    groups (autoencoders, critics): torch's fused CPU kernel over a view of each parameter
+    tensor (0.9 ms for the 48 tensors' 1.1 M parameters here, where the single-tensor path's eight passes
+    took 3.9 ms), bit for bit what torch.optim.Adam(fused=True) computes on the network's
+    parameters, moments included. Per tensor, because the kernel's last partial vector of
+    a tensor rounds differently from the rest: so any run of whole tensors (a --shards
+    shard) computes exactly what the whole vector does.
 
-    def __init__(self, n_params: int, n_ae_params: int, ae_lr: float, critic_lr: float,
+    sizes: the parameter tensors' element counts, in the vector's order (AECNet.sizes);
+    the first n_ae_params elements (whole tensors) are the autoencoders'."""
+
+    def __init__(self, sizes: list[int], n_ae_params: int, ae_lr: float, critic_lr: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
-        self.groups = [(slice(0, n_ae_params), ae_lr), (slice(n_ae_params, n_params), critic_lr)]
+        n_params = sum(sizes)
+        ends = np.cumsum([0, *sizes])
+        if n_ae_params not in ends:
+            raise ValueError(f"the autoencoders' {n_ae_params} parameters must end at a tensor boundary")
+        tensors = [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
+        self.groups = [([t for t in tensors if t.stop <= n_ae_params], ae_lr),
+                       ([t for t in tensors if t.start >= n_ae_params], critic_lr)]
         self.betas, self.eps = betas, eps
         self.step_count = 0
         self.exp_avg = torch.zeros(n_params)
         self.exp_avg_sq = torch.zeros(n_params)
+        # the moments' views, made once (load_state_dict copies into the same storage)
+        self._moments = [([self.exp_avg[t] for t in tensors], [self.exp_avg_sq[t] for t in tensors])
+                         for tensors, _ in self.groups]
 
     def step(self, params: np.ndarray, grad: np.ndarray) -> None:
         """Update params (float32 numpy vector) in place; grad is only read."""
@@ -306,10 +321,11 @@ class Adam:
             warnings.simplefilter("ignore", UserWarning)
             p_all, g_all = torch.from_numpy(params), torch.from_numpy(grad)
         step = torch.tensor(float(self.step_count))
-        for sl, lr in self.groups:
-            torch._fused_adam_([p_all[sl]], [g_all[sl]], [self.exp_avg[sl]], [self.exp_avg_sq[sl]], [], [step],
-                               lr=lr, beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps,
-                               amsgrad=False, maximize=False)
+        for (tensors, lr), (exp_avg, exp_avg_sq) in zip(self.groups, self._moments):
+            if tensors:
+                torch._fused_adam_([p_all[t] for t in tensors], [g_all[t] for t in tensors], exp_avg, exp_avg_sq, [],
+                                   [step] * len(tensors), lr=lr, beta1=self.betas[0], beta2=self.betas[1],
+                                   weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
     def state_dict(self) -> dict[str, Any]:
         return {"step": self.step_count, "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}

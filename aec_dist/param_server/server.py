@@ -45,6 +45,7 @@ from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
 from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
+from aec_dist.param_server.shard import create_shards, gather_state, shard_spans
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.perturb import Schedule
 from aec_dist.storage import RunStorage, Syncer
@@ -55,6 +56,9 @@ LOSS_BLOCK = 50
 """Training numbers enter the history as means over blocks of this many episodes."""
 CURVE_PREFIXES = ("losses/", "rewards/", "errors/train_")
 DROP_REASONS = ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")
+SHARD_INFLIGHT = 8
+"""With --shards: applied pushes whose shard applies may still be running; beyond it the
+server waits for the oldest (backpressure: the shards never fall far behind)."""
 
 
 class ParameterServer:
@@ -72,7 +76,7 @@ class ParameterServer:
         self._lock = threading.RLock()
         # learner mode's device: the launcher resolves "auto" (and reserves the GPU); a server
         # made without one computes on the CPU. Weights and Adam stay on the CPU (Adam is
-        # 0.75 ms here): the device computes the gradient only.
+        # ~1 ms here): the device computes the gradient only.
         device = config.learner_device if config.mode == "learner" and config.learner_device != "auto" else "cpu"
         if device == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("learner_device cuda: torch in the parameter server sees no CUDA device "
@@ -80,7 +84,7 @@ class ParameterServer:
         self.device = torch.device(device)
         self.net = net = AECNet().to(self.device)  # the learner's (learner mode); its layout for checkpoints
         self.layout = net.layout
-        self.adam = Adam(net.n_params, net.n_ae_params, config.ae_lr, config.critic_lr)
+        self.adam = Adam(net.sizes, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DROP_REASONS},
                          "restarts": 0}
         self.restored_from = ""
@@ -94,6 +98,15 @@ class ParameterServer:
         else:
             _, weights = init_weights(config.seed)
             self.flat, self.version = weights.flat, 0
+        # --shards K: the weights and Adam state live in K shard actors from here on (self.flat
+        # and self.adam keep the start state only); see shard.py
+        self.shards = (create_shards(config.shards, self.flat, self.adam.state_dict(), config.ae_lr, config.critic_lr,
+                                     self.version, config.wire) if config.shards > 1 else [])
+        self.shard_spans = shard_spans(config.shards) if self.shards else []
+        self.shard_versions = [self.version] * len(self.shards)  # each shard's last confirmed apply
+        self.shard_pids = ray.get([shard.pid.remote() for shard in self.shards])
+        self._applies: collections.deque[list] = collections.deque()
+        self._applies_lock = threading.Lock()  # the push thread and status() collect them
         if _restarted_by_ray():  # counted with or without a checkpoint to restart from
             self.counters["restarts"] += 1
         self.node = ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
@@ -195,6 +208,11 @@ class ParameterServer:
                     reason = "malformed"
             elif staleness > self.bound(base.version):
                 reason = "stale"
+            elif self.shards:
+                if not (isinstance(push.gradient_refs, list) and len(push.gradient_refs) == len(self.shards)
+                        and all(isinstance(r, ray.ObjectRef) for r in push.gradient_refs)
+                        and isinstance(push.gradient_max, float)):
+                    reason = "malformed"
             elif (gradient := decode_gradient(push.gradient, self.config.wire, self.flat.shape)) is None:
                 reason = "malformed"
         if batch is not None:
@@ -205,12 +223,17 @@ class ParameterServer:
             summary["perf/learner_update_s"] = time.perf_counter() - start
         with self._lock:
             if reason == "applied":
-                if not np.isfinite(largest := float(np.abs(gradient).max())):
+                largest = push.gradient_max if self.shards else float(np.abs(gradient).max())
+                if not np.isfinite(largest):
                     reason = "nonfinite"
                 elif largest > self.config.max_gradient:
                     reason = "too_large"  # finite, but its square would overflow Adam's state (or nearly)
             if reason == "applied":
-                self.adam.step(self.flat, gradient)
+                if self.shards:  # each shard fetches and applies its slice, in this order
+                    self._applies.append([shard.apply.remote(self.version + 1, [ref])
+                                          for shard, ref in zip(self.shards, push.gradient_refs)])
+                else:
+                    self.adam.step(self.flat, gradient)
                 self.version += 1
                 self.counters["updates_applied"] += 1
                 self.counters["episodes"] += 1
@@ -233,6 +256,8 @@ class ParameterServer:
             version, episodes, n_workers, bound = self.version, self.counters["episodes"], self.n_workers, self.bound()
             removed = push.worker in self.removed
             perturbation = self.schedule.index_at(episodes)
+        if self.shards:
+            self._settle_applies("all" if self.config.max_staleness == 0 else "backlog")
         if reason == "applied":
             self._mark_change(episodes)
         record = {**summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
@@ -249,6 +274,35 @@ class ParameterServer:
                 or bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes))
         return PushReply(applied=reason == "applied", reason=reason, latest=tag, weights_ref=ref, stop=done,
                          perturbation=perturbation)
+
+    def _settle_applies(self, wait: str) -> None:
+        """Collect the shards' finished applies, oldest first, waiting for "all" (the
+        synchronous mode: its worker then fetches exactly this version), for the
+        "backlog" beyond SHARD_INFLIGHT pushes, or only taking those "ready". An apply that
+        failed (a shard died, or a slice was lost with its worker before the shard fetched
+        it) would leave the shards at different versions: this process ends instead, and
+        Ray restarts the server from its checkpoint with new shards (as after a killed
+        server). Status calls only take what is "ready", and not while the push thread waits."""
+        if not self._applies_lock.acquire(blocking=wait != "ready"):
+            return
+        try:
+            while self._applies:
+                refs = self._applies[0]
+                if not (wait == "all" or (wait == "backlog" and len(self._applies) > SHARD_INFLIGHT)):
+                    ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
+                    if len(ready) < len(refs):
+                        return
+                try:
+                    versions = ray.get(refs)
+                except ray.exceptions.RayError as e:
+                    print(f"parameter server: a shard's apply failed ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0]}); restarting from the last checkpoint with new shards",
+                          file=sys.stderr, flush=True)
+                    os._exit(1)
+                self._applies.popleft()
+                self.shard_versions = versions
+        finally:
+            self._applies_lock.release()
 
     def _mark_change(self, episodes: int) -> None:
         """Log a --perturb change that takes effect at this episode count, once (the report
@@ -366,8 +420,10 @@ class ParameterServer:
             interval = self._put_s if self.publish_interval_s is None else self.publish_interval_s
             due = self.config.max_staleness == 0 or now - self._published_at >= interval
             if self._published is None or (self._published[0] != version and due):
-                # (put serialises a copy at once, under the lock: no copy of our own is needed)
-                self._published = (version, [ray.put(Weights(version=version, flat=self.flat))])
+                if self.shards:  # each shard's span, once every apply sent before this has run
+                    self._published = (version, [shard.latest.remote() for shard in self.shards])
+                else:  # (put serialises a copy at once, under the lock: no copy of our own is needed)
+                    self._published = (version, [ray.put(Weights(version=version, flat=self.flat))])
                 self._published_at, self._put_s = now, time.perf_counter() - now
             return WeightsTag(self.incarnation, self._published[0]), self._published[1]
 
@@ -414,9 +470,15 @@ class ParameterServer:
         each copies the state when its turn comes, so the file's version only goes up."""
         with self._save_lock:
             with self._lock:
-                ckpt = checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
-                                             adam=self.adam.state_dict(), layout=self.layout,
-                                             counters=dict(self.counters), run_id=self.run_id)
+                version, counters = self.version, dict(self.counters)
+                if self.shards:  # their states after every apply sent so far: this version's
+                    pending = [shard.state.remote() for shard in self.shards]
+                else:
+                    weights, adam = self.flat.copy(), self.adam.state_dict()
+            if self.shards:
+                weights, adam = gather_state(ray.get(pending))
+            ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
+                                         layout=self.layout, counters=counters, run_id=self.run_id)
             try:
                 path = checkpoint.save(ckpt, self.ckpt_path)
             except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
@@ -439,6 +501,8 @@ class ParameterServer:
     @ray.method(concurrency_group="control")
     def status(self) -> Status:
         now = time.time()
+        if self.shards:
+            self._settle_applies("ready")  # the shards' versions as of now
         with self._lock:  # a consistent copy; the pushes change these dicts
             hist = dict(sorted(self.staleness_hist.items()))
             recent = list(self.recent)
@@ -467,6 +531,8 @@ class ParameterServer:
             # Little's law: pushes waiting = their mean wait x the rate they are taken at
             "push_backlog": latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"], "mode": self.config.mode,
             "learner_device": self.learner_device(),
+            "shards": [{"span": list(span), "version": v, "pid": pid}
+                       for span, v, pid in zip(self.shard_spans, self.shard_versions, self.shard_pids)],
             "perturbation": self._perturbation_status(counters["episodes"]),
             "tests": last_test,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,

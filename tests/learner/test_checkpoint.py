@@ -14,7 +14,7 @@ from aec_dist.learner.update import Adam
 @pytest.fixture()
 def ckpt():
     net, weights = init_weights(3)
-    adam = Adam(net.n_params, net.n_ae_params, 5e-4, 5e-4)
+    adam = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4)
     rng = np.random.default_rng(0)
     for _ in range(3):
         adam.step(weights.flat, rng.normal(size=net.n_params).astype(np.float32))

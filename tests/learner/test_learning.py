@@ -29,7 +29,7 @@ def trained(env):
     magno = np.stack(magno)
     net, weights = init_weights(0)
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
-    adam, flat, curve = Adam(net.n_params, net.n_ae_params, 5e-4, 5e-4), weights.flat.copy(), []
+    adam, flat, curve = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4), weights.flat.copy(), []
     zeros = np.zeros((48, 3))
     for _ in range(250):
         batch = {"magno": magno[rng.integers(0, len(magno), 48)], "actions": zeros.astype(np.int64),

@@ -89,7 +89,7 @@ def test_critics_do_not_train_the_encoders():
 def test_adam_is_torch_adam_bit_for_bit():
     rng = np.random.default_rng(2)
     net, weights = init_weights(2)
-    ours = Adam(net.n_params, net.n_ae_params, ae_lr=5e-4, critic_lr=1e-3)
+    ours = Adam(net.sizes, net.n_ae_params, ae_lr=5e-4, critic_lr=1e-3)
     flat = weights.flat.copy()
     params = [p for p in net.parameters()]
     n_ae = len(list(net.ae.parameters()))
@@ -105,3 +105,9 @@ def test_adam_is_torch_adam_bit_for_bit():
             offset += p.numel()
         reference.step()
     np.testing.assert_array_equal(flat, net.get_flat())  # bit for bit
+    offset = 0
+    for p in params:  # and the moments
+        for ours_state, theirs in ((ours.exp_avg, "exp_avg"), (ours.exp_avg_sq, "exp_avg_sq")):
+            np.testing.assert_array_equal(ours_state[offset:offset + p.numel()].numpy(),
+                                          reference.state[p][theirs].reshape(-1).numpy())
+        offset += p.numel()
