@@ -14,14 +14,6 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.param_server import server as ps
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    ray.init(address="local", num_cpus=2, namespace="aec_dist_test", logging_level="ERROR",
-             include_dashboard=False)
-    yield
-    ray.shutdown()
-
-
 @pytest.fixture()
 def server(local_ray, tmp_path):
     config = Config(run_dir=str(tmp_path / "run"), max_staleness=2, buffer_size=100, batch_size=10,

@@ -41,14 +41,6 @@ def test_spans_are_whole_network_parts_covering_the_weights():
         Config(shards=3, mode="learner")
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    ray.init(address="local", num_cpus=2, namespace="aec_dist_test", logging_level="ERROR",
-             include_dashboard=False)
-    yield
-    ray.shutdown()
-
-
 def _server(tmp_path, name, shards):
     config = Config(run_dir=str(tmp_path / name), max_staleness=20, checkpoint_every=1000, tensorboard=False,
                     shards=shards)
