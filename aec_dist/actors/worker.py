@@ -12,6 +12,10 @@ In learner mode (`--mode learner`) the worker computes no gradient: it draws the
 from its own seeded stream (the draws the update would have made) and pushes the
 episode with it; the server gathers that batch from its mirror of this buffer and
 computes the update on its newest weights.
+
+With `--shards K` the gradient goes into this process's object store as K slices, one
+per shard, and the push carries their references (each shard fetches its own); the
+weights come back as K spans.
 """
 
 from __future__ import annotations

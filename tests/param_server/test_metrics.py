@@ -48,10 +48,10 @@ def test_the_test_error_stays_on_the_endpoint_between_evaluations(cluster):
     ray.get([recorder.evaluation.remote(), recorder.push.remote()])
     start = time.time()
     seen_at = []
-    while time.time() - start < 50:  # longer than the exporter keeps a series not recorded again
+    while time.time() - start < 40:  # longer than the exporter keeps a series not recorded again (~30 s)
         ray.get(recorder.push.remote())  # training goes on; no evaluation
         text = scrape()
         if 'ray_aec_test_error_1{' in text and 'joint="vergence"' in text:
             seen_at.append(time.time() - start)
         time.sleep(5)
-    assert seen_at and max(seen_at) > 40, seen_at  # still there ~45 s after the evaluation
+    assert seen_at and max(seen_at) > 35, seen_at  # still there ~35-40 s after the evaluation
