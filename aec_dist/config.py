@@ -93,7 +93,7 @@ class Config:
     mode: Literal["gradients", "learner"] = "gradients"
     """gradients: workers push gradients (the paper); learner: workers push episodes, the server computes each update."""
     learner_device: Literal["auto", "cpu", "cuda"] = "auto"
-    """Learner mode's torch device: auto = cuda when the cluster has a GPU (the server then reserves one), else cpu."""
+    """Learner mode's torch device: auto = cuda where the launcher's node has a GPU torch can use (then reserved), else cpu."""
     address: str = ""
     """Ray cluster address; empty joins a running local cluster if any, else starts an embedded one; "local": embedded."""
     max_staleness: int = -1

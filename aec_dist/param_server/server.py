@@ -100,11 +100,11 @@ class ParameterServer:
             self.flat, self.version = weights.flat, 0
         # --shards K: the weights and Adam state live in K shard actors from here on (self.flat
         # and self.adam keep the start state only); see shard.py
-        self.shards = (create_shards(config.shards, self.flat, self.adam.state_dict(), config.ae_lr, config.critic_lr,
-                                     self.version, config.wire) if config.shards > 1 else [])
-        self.shard_spans = shard_spans(config.shards) if self.shards else []
+        self.shard_spans = shard_spans(config.shards, net) if config.shards > 1 else []
+        self.shards = (create_shards(self.shard_spans, net, self.flat, self.adam.state_dict(), config.ae_lr,
+                                     config.critic_lr, self.version, config.wire) if self.shard_spans else [])
         self.shard_versions = [self.version] * len(self.shards)  # each shard's last confirmed apply
-        self.shard_pids = ray.get([shard.pid.remote() for shard in self.shards])
+        self.shard_pids = ray.get([shard.pid.remote() for shard in self.shards]) if self.shards else []
         self._applies: collections.deque[list] = collections.deque()
         self._applies_lock = threading.Lock()  # the push thread and status() collect them
         if _restarted_by_ray():  # counted with or without a checkpoint to restart from

@@ -68,17 +68,17 @@ def shard_spans(n_shards: int, net: AECNet | None = None) -> list[tuple[int, int
 class WeightShard:
     """One span of the weights and its Adam state: applies slices in the order it is told."""
 
-    def __init__(self, span: tuple[int, int], weights: np.ndarray, adam_state: dict, ae_lr: float,
-                 critic_lr: float, version: int, wire: str):
+    def __init__(self, span: tuple[int, int], weights: np.ndarray, adam_state: dict, sizes: list[int],
+                 n_ae_params: int, ae_lr: float, critic_lr: float, version: int, wire: str):
+        """sizes, n_ae_params: the whole vector's parameter tensors and autoencoder count (AECNet's)."""
         import torch
 
         torch.set_num_threads(1)  # as the server's Adam: the kernel's blocks, and so its rounding, are the same
-        net = AECNet()
         self.lo, self.hi = span
         self.flat = np.array(weights[self.lo:self.hi], dtype=np.float32)  # its own copy
-        ends = np.cumsum([0, *net.sizes])
+        ends = np.cumsum([0, *sizes])
         sizes = [int(b - a) for a, b in zip(ends[:-1], ends[1:]) if self.lo <= a and b <= self.hi]
-        ae_in_span = min(max(net.n_ae_params - self.lo, 0), self.hi - self.lo)
+        ae_in_span = min(max(n_ae_params - self.lo, 0), self.hi - self.lo)
         self.adam = Adam(sizes, ae_in_span, ae_lr, critic_lr)  # per tensor, as the whole vector's
         self.adam.load_state_dict({"step": adam_state["step"], "exp_avg": adam_state["exp_avg"][self.lo:self.hi],
                                    "exp_avg_sq": adam_state["exp_avg_sq"][self.lo:self.hi]})
@@ -110,8 +110,8 @@ class WeightShard:
         return {"version": self.version, "weights": self.flat.copy(), **self.adam.state_dict()}
 
 
-def create_shards(n_shards: int, weights: np.ndarray, adam_state: dict, ae_lr: float, critic_lr: float,
-                  version: int, wire: str) -> list:
+def create_shards(spans: list[tuple[int, int]], net: AECNet, weights: np.ndarray, adam_state: dict, ae_lr: float,
+                  critic_lr: float, version: int, wire: str) -> list:
     """The server's shards, spread over the cluster's nodes (no CPU reserved: applying a
     slice is a fraction of a millisecond of Adam and a fetch). Not restartable: the server
     restarts instead (see the module's docstring)."""
@@ -119,8 +119,8 @@ def create_shards(n_shards: int, weights: np.ndarray, adam_state: dict, ae_lr: f
     weights_ref = ray.put(weights)
     state_ref = ray.put(adam_state)
     return [actor_class.options(num_cpus=0, max_restarts=0, scheduling_strategy="SPREAD").remote(
-        span, weights_ref, state_ref, ae_lr, critic_lr, version, wire)
-        for span in shard_spans(n_shards)]
+        span, weights_ref, state_ref, net.sizes, net.n_ae_params, ae_lr, critic_lr, version, wire)
+        for span in spans]
 
 
 def fetch_weights(refs: list) -> np.ndarray:
