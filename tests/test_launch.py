@@ -61,15 +61,14 @@ def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(
         assert "cannot place 1 workers: the cluster has 0 CPUs" in out.stderr, out.stderr
 
 
-@pytest.mark.parametrize("mode", ["gradients", "learner", "gradients-3-shards"])
-def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, mode):
+@pytest.mark.parametrize("mode,shards", [("gradients", 1), ("learner", 1), ("gradients", 3)],
+                         ids=["gradients", "learner", "gradients-3-shards"])
+def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, mode, shards):
     """The synchronous limit of the asynchronous scheme: bit-identical weights, whether the
     worker computes the gradient or the learner does (on the batch the worker drew), and
     with the weights and Adam split over three shards."""
-    mode, _, shards = mode.partition("-")
     flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
-             "--mode", mode, "--shards", shards.split("-")[0] or "1", "--precision", "fp32", "--run-dir", "run",
-             *tiny()]
+             "--mode", mode, "--shards", str(shards), "--precision", "fp32", "--run-dir", "run", *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     distributed = checkpoint.load(tmp_path / "run")
