@@ -5,7 +5,9 @@ single-process one, and compare the two.
 
 Writes benchmarks/results/learning/dist-<name>.json: the test-error curve, when each
 joint first gets and stays below 1 (episodes and wall time), updates/s, staleness mean
-and max, and the speed-up over the single-process trainer for the same episodes.
+and max, where a worker cycle's time went in the run (medians of the workers' own
+`perf/...` records, which include waiting for a core) and the evaluations' share of the
+wall time, and the speed-up over the single-process trainer for the same episodes.
 """
 
 from __future__ import annotations
@@ -21,6 +23,23 @@ from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import machine
 from benchmarks.learning import OUT, summarise
+
+CYCLE_PARTS = {"simulator": "perf/sim_s", "acting": "perf/act_s", "gradient": "perf/gradient_s",
+               "weight fetch": "perf/fetch_s", "reply wait": "perf/reply_wait_s",
+               "cycle, CPU time": "perf/cycle_cpu_s"}
+"""The workers' per-episode records (aec_dist/actors/worker.py): wall times, but cycle_cpu_s is the
+worker process's CPU time for the whole cycle (fetch, episode, gradient, the push's serialisation)."""
+
+
+def where_time_went(applied: list[dict], tests: list[dict], wall_s: float) -> dict:
+    """The medians of the workers' cycle records (ms) and the evaluations' count, mean
+    seconds and the share of the run's wall time during which one was running."""
+    evals = [t["perf/eval_s"] for t in tests if "perf/eval_s" in t]
+    cycle = {name: 1e3 * float(np.median([r[key] for r in applied if key in r]))
+             for name, key in CYCLE_PARTS.items() if any(key in r for r in applied)}
+    return {"cycle_ms_median": cycle,
+            "evaluations": {"count": len(evals), "mean_s": float(np.mean(evals)) if evals else None,
+                            "running_share_of_wall": sum(evals) / wall_s}}
 
 
 def main() -> None:
@@ -49,6 +68,7 @@ def main() -> None:
                       "histogram": {int(k): int(v) for k, v in zip(*np.unique(staleness, return_counts=True))}},
         "dropped": {r: sum(1 for x in records if x.get("reason") == r) for r in
                     ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")},
+        **where_time_went(applied, tests, end - start),
         "all_joints_below_1_at_wall_s": wall.get(below) if below is not None else None,
         "first_staying_below_1_wall_s": {j: (wall.get(e) if e is not None else None)
                                          for j, e in summary["first_staying_below_1"].items()},
@@ -73,6 +93,10 @@ def main() -> None:
     c, b = result["test_curve"], result["first_staying_below_1"]
     print(f"{result['episodes']} episodes in {result['wall_s'] / 60:.1f} min = {result['episodes_per_s']:.2f} episodes/s "
           f"(= updates/s); staleness mean {result['staleness']['mean']:.2f} max {result['staleness']['max']}")
+    evals = result["evaluations"]
+    print("worker cycle in the run (median ms, wall): "
+          + ", ".join(f"{k} {v:.0f}" for k, v in result["cycle_ms_median"].items())
+          + f"; {evals['count']} evaluations, running {evals['running_share_of_wall']:.0%} of the wall time")
     print("final test error: " + "  ".join(f"{j} {c[j][-1]:.2f}" for j in JOINTS))
     print("first staying below 1 (episode): " + "  ".join(f"{j} {b[j]}" for j in JOINTS) + f"  all {below}"
           + (f" at {result['all_joints_below_1_at_wall_s'] / 60:.1f} min" if below is not None else ""))
