@@ -138,8 +138,10 @@ def node_processes(temp_dir: Path) -> set[int]:
     return found
 
 
-def stop_node(temp_dir: Path, grace_s: float = 10.0, sig: int = signal.SIGTERM) -> None:
-    """End one Ray node's processes: `sig`, then SIGKILL whatever is left after grace_s."""
+def stop_node(temp_dir: Path, grace_s: float = 2.0, sig: int = signal.SIGTERM) -> None:
+    """End one Ray node's processes: `sig`, then SIGKILL whatever is left after grace_s.
+    (Ray 2.61's GCS, raylet, autoscaler monitor and runtime-env agent catch SIGTERM and here
+    were all still running 10 s later: a longer grace only delays the SIGKILL.)"""
     for attempt in (sig, signal.SIGKILL):
         pids = node_processes(temp_dir)
         for pid in pids:
