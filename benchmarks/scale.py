@@ -62,11 +62,12 @@ class Generator:
         from aec_dist.param_server.shard import shard_spans
 
         self.server = ray.get_actor(server_name)
-        n = AECNet().n_params
+        net = AECNet()
+        n = net.n_params
         rng = np.random.default_rng(0)
         self.base = encode_gradient((rng.standard_normal(n) * 1e-6).astype(np.float32), wire)
         self.magno = rng.integers(0, 256, (10, 2, 12, 32, 32), dtype=np.uint8)
-        self.spans = shard_spans(shards) if shards > 1 else []  # a slice for each shard, as a worker puts them
+        self.spans = shard_spans(shards, net) if shards > 1 else []  # a slice for each shard, as a worker puts them
         self.stats: dict[int, dict] = {}
 
     def pid(self) -> int:

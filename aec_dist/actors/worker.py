@@ -48,7 +48,7 @@ class SimulatorWorker:
         self.net = AECNet()
         self.agent = Agent(self.net)
         self.learner_mode = config.mode == "learner"
-        self.spans = shard_spans(config.shards) if config.shards > 1 else []  # --shards: a slice each
+        self.spans = shard_spans(config.shards, self.net) if config.shards > 1 else []  # --shards: a slice each
         # in learner mode the buffer only draws batches (the learner gathers them from its mirror)
         self.buffer = ReplayBuffer(config.buffer_size, patches=not self.learner_mode)
         self.restarts = 0  # as the server counts them: a new process cannot know
