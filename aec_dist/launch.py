@@ -43,7 +43,7 @@ from aec_dist.config import (
     staleness_warning,
 )
 from aec_dist.learner import checkpoint
-from aec_dist.learner.update import resolve_precision
+from aec_dist.learner.update import NATIVE_BF16_ENV, PrecisionError, resolve_precision
 from aec_dist.run_state import CrashLoop, EvalSchedule, RunState, WorkerHealth
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
@@ -92,6 +92,7 @@ class WorkerSlot:
 def check_inputs(config: Config) -> None:
     """Everything that can be checked before touching Ray, so bad input fails fast."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
+    resolve_precision(config.precision)  # raises PrecisionError for a bad AEC_NATIVE_BF16
     # (at launch, not in Config: an old checkpoint's config stays readable)
     check_staleness_bound(config.max_staleness, config.workers, config.mode)
     if config.storage:
@@ -128,7 +129,9 @@ def connect(address: str) -> tuple[str, str]:
     import ray
     from ray.exceptions import AuthenticationError
 
-    options = {"namespace": NAMESPACE, "logging_level": "WARNING"}
+    options: dict[str, Any] = {"namespace": NAMESPACE, "logging_level": "WARNING"}
+    if (forced := os.environ.get(NATIVE_BF16_ENV)) is not None:  # the run's every process, on every node
+        options["runtime_env"] = {"env_vars": {NATIVE_BF16_ENV: forced}}
     try:
         if address == "local":
             ctx = ray.init(address="local", **options)
@@ -580,7 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_inputs(config)  # before absolute_paths, so errors name the paths as the user typed them
         lock = RunDirLock(config.run_dir)
-    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError) as e:
+    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError, PrecisionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if is_uri(config.resume):  # the run directory is ours now: fetch the run into it

@@ -30,7 +30,9 @@ import numpy as np
 
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
 from aec_dist.config import Config, ConfigError, build_parser, config_from_args
+from aec_dist.hardware import machine
 from aec_dist.learner.checkpoint import CheckpointError
+from aec_dist.learner.update import PrecisionError
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import StatusServer, resolve_token
@@ -150,7 +152,7 @@ def run_trial(params: dict) -> None:
     lock = launch.RunDirLock(cfg.run_dir)
     try:
         result = _train(cfg, ray.util.get_current_placement_group())
-        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"]))
+        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"]), machine=machine())
         done_file.write_text(json.dumps(result) + "\n")
     finally:
         lock.release()
@@ -283,7 +285,7 @@ def summarise(sweep_dir: Path) -> dict:
             record["episodes_to_stay_below_1"] = evaluate.episodes_to_subpixel(run)
         if result:
             record.update({k: result[k] for k in ("final_test", "claims", "cross_test", "train_s", "episodes_per_s",
-                                                  "protocol_stimuli") if k in result})
+                                                  "protocol_stimuli", "machine") if k in result})
         out_trials.append(record)
         groups.setdefault(group_key(t["overrides"]), []).append((record, run))
     return {"sweep_dir": str(sweep_dir), "grid": spec["grid"], "base": spec["base"], "trials": out_trials,
@@ -434,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         sweep_dir, spec = _spec(args, parser, argv if argv is not None else sys.argv[1:])
-    except (SweepError, ConfigError, StimulusError, CheckpointError, launch.LaunchError) as e:
+    except (SweepError, ConfigError, StimulusError, CheckpointError, launch.LaunchError, PrecisionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     base = Config.from_dict(spec["base"])

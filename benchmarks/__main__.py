@@ -27,16 +27,19 @@ def main() -> None:
     a = learner.run()
     write_result("learner", a)
     for t, row in a["by_threads"].items():
-        for p in ("fp32", "bf16"):
+        for p in a["precisions"]:
             r = row[p]
             rows.append((f"(a) update, {t} thread(s), {p}", f"{r['update_s_median'] * 1e3:.0f} ms, "
                          f"{r['achieved_gflop_s']:.0f} GFLOP/s", f"{p} GEMM peak {r['gemm_peak_gflop_s']:.0f} GFLOP/s",
                          f"{r['fraction_of_own_peak']:.2f}"))
-        rows.append((f"(a) bf16 vs fp32 update, {t} thread(s)", f"{row['bf16']['achieved_gflop_s']:.0f} GFLOP/s",
-                     f"fp32 GEMM peak {row['fp32']['gemm_peak_gflop_s']:.0f}", f"{row['bf16_vs_fp32_peak']:.2f}"))
-    n = a["bf16_numerics"]
-    rows.append(("(a) bf16 numerics", f"grad rel. L2 {n['ae_gradient_relative_l2']:.3f}, cos {n['ae_gradient_cosine']:.4f}",
-                 "fp32", f"loss {n['magno_loss_relative']:.2%}"))
+        if "bf16" in row:
+            rows.append((f"(a) bf16 vs fp32 update, {t} thread(s)", f"{row['bf16']['achieved_gflop_s']:.0f} GFLOP/s",
+                         f"fp32 GEMM peak {row['fp32']['gemm_peak_gflop_s']:.0f}", f"{row['bf16_vs_fp32_peak']:.2f}"))
+    if n := a.get("bf16_numerics"):
+        rows.append(("(a) bf16 numerics", f"grad rel. L2 {n['ae_gradient_relative_l2']:.3f}, cos "
+                     f"{n['ae_gradient_cosine']:.4f}", "fp32", f"loss {n['magno_loss_relative']:.2%}"))
+    for line in a["skipped"]:
+        rows.append(("(a) skipped", line, "-", "-"))
 
     print("(b) simulator ...", flush=True)
     b = sim.run()

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
-from aec_dist.learner.update import resolve_precision
+from aec_dist.hardware import machine
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -17,29 +16,6 @@ def proc_cpu_s(pid: int | str) -> float:
     """CPU seconds (user + system) a process has used so far, from /proc/PID/stat."""
     fields = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def machine() -> dict:
-    import torch
-
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M"),
-            "native_bf16": resolve_precision("auto") == "bf16"}
-    try:
-        import ray
-
-        info["ray"] = ray.__version__
-    except ImportError:
-        pass
-    return info
 
 
 def write_result(name: str, result: dict) -> Path:

@@ -92,12 +92,14 @@ def run() -> dict:
     torch.set_num_threads(1)
     precision = resolve_precision("auto")
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    print(f"  memory bandwidth and GEMM peaks ({precision}) ...", flush=True)
     bandwidth = memory_bandwidth()
     peak = gemm_peak(dtype)
     peak32 = gemm_peak(torch.float32)
     config = Config(seed=0)
     env = BinocularHeadEnv(config)
     env.reset(seed=0)
+    print("  simulator and looks ...", flush=True)
     bare = timed(lambda: env.scene.render(env.head.state, env.distance), 200)
     rng = np.random.default_rng(0)
     steps = 500
@@ -111,6 +113,7 @@ def run() -> dict:
     agent = Agent(net)
     magno = env.magno()
     look_s = timed(lambda: agent.look(magno), 200)
+    print("  a full replay buffer, then the update ...", flush=True)
     # a full replay buffer of real transitions
     buffer = ReplayBuffer(config.buffer_size, patches=True)
     while len(buffer) < config.buffer_size:
@@ -127,6 +130,7 @@ def run() -> dict:
     gflop = update_gflop() * len(batch["counts"]) / BATCH  # repeated draws are computed once
     rest_bytes = elementwise_bytes(len(batch["counts"]), 2 if precision == "bf16" else 4)
     grad, _ = compute_gradients(net, batch, precision)
+    print("  push and weight fetch ...", flush=True)
     push = Push(worker=0, base=None, gradient=grad, magno=batch["magno"][:10], actions=batch["actions"][:10],
                 rewards=batch["rewards"][:10], summary={"losses/x": 0.0})
     pickle_s = timed(lambda: pickle.dumps(push, protocol=5, buffer_callback=lambda b: None), 50)

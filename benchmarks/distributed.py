@@ -154,15 +154,23 @@ def server_capacity(pushes: int = 200) -> dict:
 
 
 def run(seconds: float = 60.0) -> dict:
+    stage = lambda what: print(f"  {what} (~{WARMUP_S + seconds:.0f} s) ...", flush=True)  # noqa: E731
+    stage("single-process trainer")
     single = single_process_rate(seconds)
-    launches = {w: launch_rate(w, seconds) for w in (1, 2)}
+    launches = {}
+    for w in (1, 2):
+        stage(f"launch, {w} worker(s)")
+        launches[w] = launch_rate(w, seconds)
+    stage("launch, 2 workers with evaluations")
     launches["2+eval"] = launch_rate(2, seconds, eval_every=EVAL_EVERY)
     with_eval = launches["2+eval"]
     # at the default cadence: one evaluation per Config().eval_every episodes
     evals_per_s = with_eval["episodes_per_s"] / Config().eval_every
     eval_share = with_eval["eval_cpu_s_each"] * evals_per_s / (os.cpu_count() or 1)
+    stage("learner mode, 1 worker")
     launches["learner-1"] = launch_rate(1, seconds, mode="learner")
     learner = launches["learner-1"]
+    print("  parameter server alone ...", flush=True)
     server = server_capacity()
     produced = sum(launches[2]["per_worker_pushes_per_s"].values())
     per_worker = produced / 2

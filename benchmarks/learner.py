@@ -28,7 +28,7 @@ from aec_dist.config import Config
 from aec_dist.learner.agent import Agent, play_episode
 from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
+from aec_dist.learner.update import COMPUTE_DTYPE, Adam, compute_gradients, native_bf16, resolve_precision
 from aec_dist.sim.env import BinocularHeadEnv
 from benchmarks.common import write_result
 
@@ -72,31 +72,46 @@ def batch_of(rng: np.random.Generator) -> dict[str, np.ndarray]:
             "rewards": rng.normal(size=(BATCH, 3)).astype(np.float32)}
 
 
-def run(threads: tuple[int, ...] = (1, 2), repeat: int = 8) -> dict:
+def measured_precisions(bf16: bool | None = None) -> tuple[str, ...]:
+    """fp32 always; bf16 where the CPU has it natively, or when asked (bf16=True). Emulated
+    bf16 runs ~70x slower than fp32 (a 512^3 GEMM at 1.3 GFLOP/s on an AVX2-only EPYC):
+    its rows would take many minutes and measure nothing a run would use."""
+    return ("fp32", "bf16") if (native_bf16() if bf16 is None else bf16) else ("fp32",)
+
+
+def run(threads: tuple[int, ...] = (1, 2), repeat: int = 8, bf16: bool | None = None) -> dict:
+    """The update at each thread count and precision against that precision's GEMM peak;
+    a bf16 row only where measured_precisions has it (the result says which were skipped)."""
     net, _ = init_weights(0)
     rng = np.random.default_rng(0)
     batch = batch_of(rng)
     gflop = update_gflop()
-    result: dict = {"update_gflop": gflop, "batch": BATCH, "by_threads": {}}
+    precisions = measured_precisions(bf16)
+    result: dict = {"update_gflop": gflop, "batch": BATCH, "by_threads": {}, "precisions": list(precisions),
+                    "skipped": [] if "bf16" in precisions else ["bf16: this CPU has no native bf16 (--bf16 runs it)"]}
     before = torch.get_num_threads()
     try:
         for t in threads:
             torch.set_num_threads(t)
-            row = {}
-            for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-                peak = gemm_peak(dtype)
+            row: dict = {}
+            for precision in precisions:
+                print(f"  update, {t} thread(s), {precision} ...", flush=True)
+                peak = gemm_peak(COMPUTE_DTYPE[precision])
                 times = _time(lambda: compute_gradients(net, batch, precision), repeat)
                 median = statistics.median(times)
                 row[precision] = {"update_s_median": median, "update_s_min": min(times),
                                   "achieved_gflop_s": gflop / median, "gemm_peak_gflop_s": peak,
                                   "fraction_of_own_peak": gflop / median / peak}
-            row["bf16_speedup_over_fp32"] = row["fp32"]["update_s_median"] / row["bf16"]["update_s_median"]
             row["fp32_fraction_of_fp32_peak"] = row["fp32"]["fraction_of_own_peak"]
-            row["bf16_vs_fp32_peak"] = gflop / row["bf16"]["update_s_median"] / row["fp32"]["gemm_peak_gflop_s"]
+            if "bf16" in row:
+                row["bf16_speedup_over_fp32"] = row["fp32"]["update_s_median"] / row["bf16"]["update_s_median"]
+                row["bf16_vs_fp32_peak"] = gflop / row["bf16"]["update_s_median"] / row["fp32"]["gemm_peak_gflop_s"]
             result["by_threads"][str(t)] = row
     finally:
         torch.set_num_threads(before)
-    result["bf16_numerics"] = bf16_difference(net, rng)
+    if "bf16" in precisions:
+        print("  bf16 against fp32 numerics ...", flush=True)
+        result["bf16_numerics"] = bf16_difference(net, rng)
     return result
 
 
@@ -179,6 +194,8 @@ def main() -> None:
                         help="measure learner mode's update path on this device (default: the CPU update table)")
     parser.add_argument("--seconds", type=float, default=30.0, help="with --device: how long to run the learner")
     parser.add_argument("--threads", type=int, default=1, help="with --device: torch threads of the learner")
+    parser.add_argument("--bf16", action="store_true",
+                        help="also time bf16 on a CPU without native bf16 (emulated: many minutes)")
     args = parser.parse_args()
     if args.device:
         r = learner_path(args.device, args.seconds, args.threads)
@@ -189,17 +206,20 @@ def main() -> None:
               "workers")
         print("wrote", write_result(f"learner-path-{args.device}", r))
         return
-    result = run()
+    result = run(bf16=True if args.bf16 else None)
     print(f"update on a batch of {BATCH}: {result['update_gflop']:.1f} GFLOP of autoencoder GEMMs")
     for t, row in result["by_threads"].items():
-        for p in ("fp32", "bf16"):
+        for p in result["precisions"]:
             r = row[p]
             print(f"  {t} thread(s) {p}: {r['update_s_median'] * 1e3:6.1f} ms, {r['achieved_gflop_s']:6.1f} GFLOP/s "
                   f"= {r['fraction_of_own_peak']:.0%} of the {p} GEMM peak ({r['gemm_peak_gflop_s']:.0f} GFLOP/s)")
-        print(f"  {t} thread(s): bf16 {row['bf16_speedup_over_fp32']:.2f}x faster than fp32")
-    n = result["bf16_numerics"]
-    print(f"bf16 vs fp32: gradient relative L2 {n['ae_gradient_relative_l2']:.4f}, cosine {n['ae_gradient_cosine']:.5f}, "
-          f"loss {n['magno_loss_relative']:.2%}")
+        if "bf16" in row:
+            print(f"  {t} thread(s): bf16 {row['bf16_speedup_over_fp32']:.2f}x faster than fp32")
+    if n := result.get("bf16_numerics"):
+        print(f"bf16 vs fp32: gradient relative L2 {n['ae_gradient_relative_l2']:.4f}, cosine "
+              f"{n['ae_gradient_cosine']:.5f}, loss {n['magno_loss_relative']:.2%}")
+    for line in result["skipped"]:
+        print(f"skipped {line}")
     print("wrote", write_result("learner", result))
 
 

@@ -12,6 +12,7 @@ import pytest
 import ray
 
 from aec_dist.learner import checkpoint
+from aec_dist.learner.update import resolve_precision
 from tests.ray_helpers import attached_cluster, start_launch, tiny, wait_for
 
 
@@ -21,7 +22,8 @@ def cluster():
         yield c
 
 
-@pytest.fixture(scope="module", params=["gradients", "learner"])
+# learner mode reports the precision its updates run in: CI runs it again with AEC_NATIVE_BF16=0
+@pytest.fixture(scope="module", params=["gradients", pytest.param("learner", marks=pytest.mark.precision)])
 def run(cluster, tmp_path_factory, request):
     """A run joined to the cluster, going until stopped, checkpointing every 5 updates."""
     cwd = tmp_path_factory.mktemp("launch")
@@ -84,7 +86,8 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
     assert carried_on["node"] == before["node"]  # pinned to the launcher's node
     # the restarted learner computes where the first one did (no GPU here: the CPU)
     assert carried_on["learner_device"] == before["learner_device"]
-    assert before["learner_device"] == ("" if before["mode"] == "gradients" else "cpu bf16")
+    # what the detection gives on this CPU (fp32 where bf16 is not native, or with AEC_NATIVE_BF16=0)
+    assert before["learner_device"] == ("" if before["mode"] == "gradients" else f"cpu {resolve_precision('auto')}")
 
 
 def test_sigint_checkpoints_and_exits_cleanly(run):

@@ -1,11 +1,21 @@
 """compute-then-apply equals autograd on the whole loss, and our Adam is torch's Adam."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
+from aec_dist.learner.update import (
+    NATIVE_BF16_ENV,
+    Adam,
+    PrecisionError,
+    compute_gradients,
+    cpu_has_native_bf16,
+    native_bf16,
+    resolve_precision,
+)
 from tests.learner.reference import reference_total_loss
 
 
@@ -63,15 +73,40 @@ def test_bf16_gradients_are_close_to_fp32():
     assert m16["losses/ae_magno"] == pytest.approx(m32["losses/ae_magno"], rel=0.01)
 
 
-def test_auto_precision_is_bf16_exactly_where_the_cpu_has_native_bf16():
-    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
-    flags = set()
+def _cpuinfo_flags() -> set[str]:
     for line in open("/proc/cpuinfo"):
         if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            break
-    native = bool(flags & {"amx_bf16", "avx512_bf16"})
-    assert resolve_precision("auto") == ("bf16" if native else "fp32")
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def test_the_native_bf16_probe_agrees_with_the_cpus_flags():
+    assert cpu_has_native_bf16() == bool(_cpuinfo_flags() & {"amx_bf16", "avx512_bf16"})
+
+
+@pytest.mark.precision
+def test_auto_precision_is_bf16_exactly_where_bf16_is_native():
+    """Derived from the detection (and AEC_NATIVE_BF16, which CI sets to 0 in a second pass),
+    never from the machine the test was written on."""
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    assert resolve_precision("auto") == ("bf16" if native_bf16() else "fp32")
+    if os.environ.get(NATIVE_BF16_ENV) == "0":
+        assert resolve_precision("auto") == "fp32"
+
+
+def test_the_override_forces_fp32_anywhere_and_native_bf16_only_where_it_exists(monkeypatch):
+    monkeypatch.setenv(NATIVE_BF16_ENV, "0")
+    assert not native_bf16() and resolve_precision("auto") == "fp32"
+    monkeypatch.setenv(NATIVE_BF16_ENV, "1")
+    if cpu_has_native_bf16():
+        assert resolve_precision("auto") == "bf16"
+    else:
+        with pytest.raises(PrecisionError, match="no native bf16"):
+            resolve_precision("auto")
+    monkeypatch.setenv(NATIVE_BF16_ENV, "yes")
+    with pytest.raises(PrecisionError, match="must be 0 or 1"):
+        resolve_precision("auto")
+    assert resolve_precision("fp32") == "fp32"  # an explicit precision never reads it
 
 
 def test_critics_do_not_train_the_encoders():
