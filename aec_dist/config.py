@@ -56,6 +56,8 @@ class Config:
     """Iterations per episode."""
     texture_size: int = 1024
     """Side of the square screen texture in texels (well above the pixel footprint, see simulator docs)."""
+    episodes_per_texture: int = 4
+    """Training episodes per texture crop, each with the screen a quarter turn further (1: a new crop each, as the authors')."""
     perturb: str = ""
     """Perturbations "EPISODE:field=value,...;..." (e.g. "5000:vergence_gain=1.5,right_blur=1"): see sim/perturb.py."""
 
@@ -74,6 +76,16 @@ class Config:
     """Replay buffer capacity in transitions (per simulator worker)."""
     batch_size: int = 200
     """Transitions per update, sampled uniformly from the buffer."""
+    huber_delta: float = 1.0
+    """Threshold of the critics' Huber loss, in reward units (the authors' code: 0.5)."""
+    critic_clip: float = 0.0
+    """Clip each critic's gradient to this L2 norm before it is applied (0: no clipping)."""
+    lr_schedule: Literal["constant", "cosine", "linear"] = "constant"
+    """Learning rates over the updates: constant (the paper), or decaying to lr_final x the start at --episodes."""
+    lr_final: float = 0.1
+    """With a decaying lr_schedule: the final learning rates as a fraction of ae_lr and critic_lr."""
+    ema_decay: float = 0.0
+    """Polyak averaging for the tested (greedy) policy: avg = d*avg + (1-d)*weights per update (0: off); acting stays raw."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """Autoencoder gradient arithmetic: auto = bf16 where the CPU has native bf16 (AMX, AVX512-BF16), else fp32."""
     torch_threads: int = 1
@@ -85,11 +97,19 @@ class Config:
     eval_distance: float = 2.0
     """Screen distance of all evaluations, metres."""
     eval_stimuli: int = 20
-    """Number of fixed test stimuli."""
+    """Test stimuli of the periodic test (each from the paper's 16 start errors per joint)."""
+    eval_large_every: int = 2500
+    """Every this many episodes, and at the end, the test runs on eval_large_stimuli stimuli (0: only at the end)."""
+    eval_large_stimuli: int = 100
+    """Test stimuli of the large test (its first eval_stimuli give that test's periodic value too)."""
+    eval_raw: bool = True
+    """With ema_decay: test the raw weights too, beside the averaged ones (a second test each time)."""
 
     # --- distributed (SPEC §8) ---
     workers: int = 2
-    """Simulator worker actors, 1 CPU each."""
+    """Simulator worker actors, cpus_per_worker CPUs each."""
+    cpus_per_worker: float = 1.0
+    """CPUs each worker reserves; below 1 workers share cores (e.g. 0.1666: the paper's 12 workers on 2 cores)."""
     mode: Literal["gradients", "learner"] = "gradients"
     """gradients: workers push gradients (the paper); learner: workers push episodes, the server computes each update."""
     learner_device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -135,11 +155,12 @@ class Config:
                     "vergence_max_deg", "episode_length", "ae_lr", "critic_lr",
                     "buffer_size", "batch_size", "torch_threads", "eval_distance",
                     "eval_stimuli", "workers", "checkpoint_every", "reward_scale", "max_gradient", "storage_sync_s",
-                    "log_every", "placement_timeout_s"]
+                    "log_every", "placement_timeout_s", "episodes_per_texture", "huber_delta", "lr_final",
+                    "eval_large_stimuli", "cpus_per_worker"]
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ["episodes", "screen_speed_max", "eval_every"]:
+        for name in ["episodes", "screen_speed_max", "eval_every", "eval_large_every", "critic_clip"]:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.max_staleness < -1:
@@ -150,6 +171,18 @@ class Config:
                 f"screen_distance_min ({self.screen_distance_min})")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ConfigError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.lr_final > 1.0:
+            raise ConfigError(f"lr_final must be in (0, 1], got {self.lr_final}")
+        if self.lr_schedule != "constant" and not self.episodes:
+            raise ConfigError(f"lr_schedule {self.lr_schedule!r} decays over --episodes: give a number of episodes "
+                              "(0 runs until stopped)")
+        if self.eval_large_stimuli < self.eval_stimuli:
+            raise ConfigError(f"eval_large_stimuli ({self.eval_large_stimuli}) must be >= eval_stimuli "
+                              f"({self.eval_stimuli})")
+        if self.cpus_per_worker > 1 or worker_cpus(self.cpus_per_worker) <= 0:
+            raise ConfigError(f"cpus_per_worker must be in [0.0001, 1] (Ray's resolution), got {self.cpus_per_worker}")
         if not self.screen_width_deg < 120:
             raise ConfigError(f"screen_width_deg must be < 120, got {self.screen_width_deg}")
         if self.pan_tilt_range_deg > 80 or self.vergence_max_deg > 80:
@@ -212,6 +245,12 @@ class Config:
         if not isinstance(values, dict):
             raise ConfigError(f"config file {path} must hold a table of field values")
         return cls.from_dict(values, source=str(path))
+
+
+def worker_cpus(cpus_per_worker: float) -> float:
+    """The CPUs a worker asks Ray for: cpus_per_worker down to Ray's resolution of 0.0001, so
+    k workers of 1/k fit k... cores (12 x 0.1666 = 1.9992 fits 2; 12 x 0.1667 would not)."""
+    return math.floor(cpus_per_worker * 10_000 + 1e-9) / 10_000
 
 
 def staleness_bound(max_staleness: int, workers: int) -> int:

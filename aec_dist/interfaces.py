@@ -79,5 +79,11 @@ class GradientSink(Protocol):
     def push(self, push: Push) -> PushReply: ...
 
 
+STAT_SUFFIXES = {"mean": "", "mean_4start": "_4start", "median": "_median", "within_1": "_within1",
+                 "ci_lo": "_ci_lo", "ci_hi": "_ci_hi"}
+"""A test's statistics per joint (learner/evaluation.summarise) as named in the log and the
+status: errors/test_pan, errors/test_pan_4start, ..., errors/test_pan_ci_hi (and with the
+prefixes large_test, test_raw, large_test_raw)."""
+
 Status = dict[str, Any]
 """ParameterServer.status(): plain data, the same fields the gRPC GetStatus returns."""

@@ -41,6 +41,7 @@ from aec_dist.config import (
     config_from_args,
     staleness_bound,
     staleness_warning,
+    worker_cpus,
 )
 from aec_dist.learner import checkpoint
 from aec_dist.learner.update import NATIVE_BF16_ENV, PrecisionError, resolve_precision
@@ -58,7 +59,14 @@ REMOVE_TIMEOUT_S = 60.0
 """A worker removed by a resize gets this long to finish its push before being killed."""
 STATUS_TIMEOUT_S = 60.0
 CHECKPOINT_TIMEOUT_S = 120.0
-FINAL_EVAL_TIMEOUT_S = 600.0
+
+
+def final_eval_timeout(config: Config) -> float:
+    """How long the final tests may take before the run gives up on them (the checkpoint is
+    written first): generous, ~30 s per stimulus and weight set tested (a large test of 100
+    stimuli takes ~11 min on a slow 2-core machine, ~4 with native bf16 and faster renders)."""
+    weight_sets = 2 if config.ema_decay and config.eval_raw else 1
+    return 600.0 + 30.0 * config.eval_large_stimuli * weight_sets
 POLL_S = 1.0
 """How often the launcher refreshes the status (and the gRPC service's view of it)."""
 
@@ -188,9 +196,11 @@ class Launcher:
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.run = RunState()
         self.health = WorkerHealth()
-        self.evals: EvalSchedule | None = None
-        self.eval_pending = None
-        self.server = self.evaluator = self.placement_group = None
+        self.evals: dict[str, EvalSchedule] = {}
+        self.eval_pending: dict[str, Any] = {}
+        self.evaluators: dict[str, Any] = {}
+        """"periodic" (the curve, every eval_every) and "large" (every eval_large_every and at the end)."""
+        self.server = self.placement_group = None
         self.slots: dict[int, WorkerSlot] = {}
         self.free_bundles: list[int] = []  # of the start-up placement group, from removed workers
         self.removed: list[int] = []
@@ -211,12 +221,13 @@ class Launcher:
         cfg = self.config
         cpus = ray.cluster_resources().get("CPU", 0)
         learner = server.learner_cpus(cfg)
-        if self.reserved is None and cpus < cfg.workers + learner and not cfg.wait_for_nodes:
+        each = worker_cpus(cfg.cpus_per_worker)
+        if self.reserved is None and cpus < cfg.workers * each + learner - 1e-9 and not cfg.wait_for_nodes:
             raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner
                                                                          else "")
-                              + f": the cluster has {cpus:g} CPUs and each worker needs 1 (start more nodes, use "
-                              f"--workers {max(1, int(cpus) - learner)}, or on an autoscaling cluster "
-                              f"--wait-for-nodes)")
+                              + f": the cluster has {cpus:g} CPUs and each worker needs {each:g} (start more nodes, "
+                              f"use --workers {max(1, int((cpus - learner) / each))}, share cores with "
+                              f"--cpus-per-worker, or on an autoscaling cluster --wait-for-nodes)")
         node = ray.get_runtime_context().get_node_id()
         if not learner and self.reserved is None:
             self._place_workers()
@@ -236,10 +247,12 @@ class Launcher:
             self._place_workers()
         self.run.set(status=status, status_time=time.time())
         name = server.actor_name(self.run_id)
-        self.evaluator = evaluator.create(cfg, name, self.run_id, node)
+        self.evaluators = {kind: evaluator.create(cfg, name, self.run_id, node, kind) for kind in ("periodic", "large")}
         for i in range(cfg.workers):
             self._add_worker(i, self.reserved or self.placement_group, i, own_group=False)
-        self.evals = EvalSchedule(cfg.eval_every, status["counters"]["episodes"])
+        episodes = status["counters"]["episodes"]
+        self.evals = {"periodic": EvalSchedule(cfg.eval_every, episodes),
+                      "large": EvalSchedule(cfg.eval_large_every, episodes)}
 
     def _place_workers(self) -> None:
         """Reserve a CPU per worker (spread over the nodes), or raise LaunchError."""
@@ -247,7 +260,8 @@ class Launcher:
         from ray.util.placement_group import placement_group, remove_placement_group
 
         cfg = self.config
-        self.placement_group = placement_group([{"CPU": 1}] * cfg.workers, strategy="SPREAD")
+        self.placement_group = placement_group([{"CPU": worker_cpus(cfg.cpus_per_worker)}] * cfg.workers,
+                                               strategy="SPREAD")
         if not self.placement_group.wait(timeout_seconds=cfg.placement_timeout_s):
             free = ray.available_resources().get("CPU", 0)
             remove_placement_group(self.placement_group)
@@ -324,10 +338,11 @@ class Launcher:
         fresh = needed - reusable
         free = ray.available_resources().get("CPU", 0)
         total = ray.cluster_resources().get("CPU", 0)
-        if fresh > free and not self.config.wait_for_nodes:
+        each = worker_cpus(self.config.cpus_per_worker)
+        if fresh * each > free + 1e-9 and not self.config.wait_for_nodes:
             raise ResizeError(f"no CPU for {fresh} more workers: {free:g} of {total:g} CPUs are free (each worker "
-                              f"needs 1; on an autoscaling cluster launch with --wait-for-nodes)")
-        groups = [placement_group([{"CPU": 1}]) for _ in range(fresh)]
+                              f"needs {each:g}; on an autoscaling cluster launch with --wait-for-nodes)")
+        groups = [placement_group([{"CPU": each}]) for _ in range(fresh)]
         deadline = time.time() + self.config.placement_timeout_s
         if not all(g.wait(timeout_seconds=max(0.0, deadline - time.time())) for g in groups):
             for g in groups:
@@ -391,12 +406,13 @@ class Launcher:
         done, _ = ray.wait(runs, num_returns=len(runs), timeout=0)
         for ref in done:
             ray.get(ref)  # re-raises a worker's own exception
-        if self.eval_pending is not None and ray.wait([self.eval_pending], timeout=0)[0]:
-            ray.get(self.eval_pending)
-            self.eval_pending = None
-        if status["state"] == "running" and self.evals.due(status["counters"]["episodes"],
-                                                             running=self.eval_pending is not None):
-            self.eval_pending = self.evaluator.evaluate.remote()
+        for kind, schedule in self.evals.items():  # each kind on its own evaluator: a large test never delays
+            pending = self.eval_pending.get(kind)  # the periodic curve
+            if pending is not None and ray.wait([pending], timeout=0)[0]:
+                ray.get(pending)
+                pending = self.eval_pending[kind] = None
+            if status["state"] == "running" and schedule.due(status["counters"]["episodes"], running=pending is not None):
+                self.eval_pending[kind] = self.evaluators[kind].evaluate.remote(large=kind == "large")
         return status
 
     def finished(self) -> bool:
@@ -434,11 +450,15 @@ class Launcher:
             runs = [s.run_ref for s in self.slots.values()]
         ray.wait(runs, num_returns=len(runs), timeout=STOP_TIMEOUT_S)
         ckpt = ray.get(self.server.save_checkpoint.remote(), timeout=CHECKPOINT_TIMEOUT_S)
-        if self.eval_pending is not None:
-            ray.wait([self.eval_pending], timeout=STOP_TIMEOUT_S if not evaluate else FINAL_EVAL_TIMEOUT_S)
-        if evaluate:
+        timeout = final_eval_timeout(self.config)
+        pending = [ref for ref in self.eval_pending.values() if ref is not None]
+        if pending:
+            ray.wait(pending, num_returns=len(pending), timeout=STOP_TIMEOUT_S if not evaluate else timeout)
+        if evaluate:  # the last periodic test (the curve's end) and the large one, side by side
+            finals = {kind: e.evaluate.remote(large=kind == "large") for kind, e in self.evaluators.items()}
             try:
-                self.run.set(final_test=ray.get(self.evaluator.evaluate.remote(), timeout=FINAL_EVAL_TIMEOUT_S))
+                tests = {kind: ray.get(ref, timeout=timeout) for kind, ref in finals.items()}
+                self.run.set(final_test=tests["large"], final_periodic_test=tests["periodic"])
             except (ray.exceptions.RayError, TimeoutError) as e:
                 print(f"final evaluation failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
                       f"the checkpoint at version {ckpt['version']} is written", file=sys.stderr, flush=True)
@@ -481,7 +501,7 @@ class Launcher:
 
         with self._slots_lock:
             slots = list(self.slots.values())
-        for actor in [*(s.actor for s in slots), self.evaluator]:
+        for actor in [*(s.actor for s in slots), *self.evaluators.values()]:
             if actor is not None:
                 ray.kill(actor, no_restart=True)
         for slot in slots:
@@ -656,6 +676,10 @@ def _run(config: Config) -> int:
                       "resolved on this CPU)" if config.mode == "gradients" else
                       f"updates on {status['learner_device']} (--precision {config.precision}, --learner-device "
                       f"{config.learner_device})")
+        if config.cpus_per_worker < 1:
+            print(f"note: each worker reserves {worker_cpus(config.cpus_per_worker):g} CPU (--cpus-per-worker): the "
+                  f"{config.workers} workers share {ray.cluster_resources().get('CPU', 0):g} CPUs' cores, each playing at "
+                  "a fraction of one core's speed (more replay, not more episodes/s)", flush=True)
         print(f"run {launcher.run_id}: {config.workers} workers ({where}), run dir {config.run_dir}, {arithmetic}"
               + (f", resumed from {status['restored_from']} at version {status['version']}"
                  if status.get("restored_from") else "")
@@ -667,8 +691,11 @@ def _run(config: Config) -> int:
         print(progress_line(run.status, elapsed, first))
         if run.final_test:
             t = run.final_test
-            print("final test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS)
-                  + f"  (version {t['version']}, episode {t['episode']})")
+            print(f"final test error (large test: {t['n_stimuli']} stimuli x {len(t['starts'])} starts, {t['weights']} "
+                  "weights; 90 % interval): " + "  ".join(
+                      f"{j} {t[j]:.3f} [{t['stats'][j]['ci_lo']:.2f}, {t['stats'][j]['ci_hi']:.2f}]" for j in JOINTS)
+                  + f"  (version {t['version']}, episode {t['episode']})"
+                  + ("; raw weights " + "  ".join(f"{j} {t['raw'][j]:.3f}" for j in JOINTS) if "raw" in t else ""))
         print(f"checkpoint: {ckpt['path']} (version {ckpt['version']})"
               + (f"; stopped by {run.stop_reason}" if run.stop_reason else ""), flush=True)
         played = run.status["counters"]["episodes"] - first

@@ -123,6 +123,8 @@ class RunState:
         self.status: dict[str, Any] = {}
         self.status_time = 0.0
         self.final_test: dict | None = None
+        """The final large test (the run's result); final_periodic_test the curve's last point."""
+        self.final_periodic_test: dict | None = None
 
     def set(self, **changes: Any) -> None:
         if "state" in changes and changes["state"] not in self.STATES:

@@ -42,9 +42,9 @@ def table(s: pb.Status) -> str:
         + (f"   perturbation {s.perturbation} since episode {s.perturbation_since}"
            if s.perturbation not in ("", "none") else ""),
     ]
-    t = s.latest_test
-    lines.append("test error (px, px/iteration): " + ("  ".join(f"{j} {getattr(t, j):.3f}" for j in JOINTS)
-                 + f"  at episode {t.episode} (version {t.version})" if t.available else "not measured yet"))
+    for name, t in (("test error", s.latest_test), ("large test", s.latest_large_test)):
+        if t.available or name == "test error":
+            lines.append(f"{name} (px, px/iteration): " + (test_text(t) if t.available else "not measured yet"))
     train = [f"{j} {s.latest[f'errors/train_{j}']:.2f}" for j in JOINTS if f"errors/train_{j}" in s.latest]
     if train:
         lines.append("train error at episode end (eps-greedy, last 20): " + "  ".join(train))
@@ -60,6 +60,16 @@ def table(s: pb.Status) -> str:
             lines.append(f"{w.index:6d} {w.state:8} {w.episodes:8d} {w.last_staleness:9d} "
                          f"{w.heartbeat_age_s:8.1f}s {w.restarts:8d}  {w.node_id[:12]}")
     return "\n".join(lines)
+
+
+def test_text(t: pb.TestErrors) -> str:
+    """The means per joint with their 90 % interval, e.g. "pan 0.62 [0.48, 0.79]", and what was tested."""
+    def joint(j: str) -> str:
+        stats = t.joints.get(j)
+        return f"{j} {getattr(t, j):.3f}" + (f" [{stats.ci_lo:.2f}, {stats.ci_hi:.2f}]" if stats else "")
+    raw = "" if not t.raw else "  (raw weights: " + "  ".join(f"{j} {t.raw[j].mean:.3f}" for j in JOINTS if j in t.raw) + ")"
+    return ("  ".join(joint(j) for j in JOINTS) + f"  at episode {t.episode} (version {t.version}; "
+            f"{t.stimuli or '?'} stimuli x 16 starts, {t.weights or 'raw'} weights)" + raw)
 
 
 def show(s: pb.Status, as_json: bool) -> None:

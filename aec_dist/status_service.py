@@ -25,6 +25,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from aec_dist.interfaces import STAT_SUFFIXES
 from aec_dist.sim.head import JOINTS
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
@@ -102,6 +103,8 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     msg.latest.update({k: float(v) for k, v in snap["latest"].items() if isinstance(v, (int, float))})
     if snap.get("tests"):
         msg.latest_test.CopyFrom(_test(snap["tests"]))
+    if snap.get("large_test"):
+        msg.latest_large_test.CopyFrom(_test(snap["large_test"], "large_test"))
     s = snap["staleness"]
     msg.staleness.mean, msg.staleness.max, msg.staleness.bound = s["mean"], s["max"], s["bound"]
     msg.staleness.histogram.update({int(k): int(v) for k, v in s["histogram"].items()})  # deprecated field
@@ -113,18 +116,26 @@ def to_proto(snap: dict[str, Any]) -> pb.Status:
     return msg
 
 
-def _test(record: dict) -> pb.TestErrors:
-    return pb.TestErrors(available=True, episode=int(record["step"]), version=int(record.get("eval/version", 0)),
-                         **{j: float(record[f"errors/test_{j}"]) for j in JOINTS})
+def _test(record: dict, prefix: str = "test") -> pb.TestErrors:
+    """A test record of the log (a periodic one, or with prefix "large_test" a large one)."""
+    msg = pb.TestErrors(available=True, episode=int(record["step"]), version=int(record.get("eval/version", 0)),
+                        stimuli=int(record.get("eval/stimuli", 0)), weights=str(record.get("eval/weights", "raw")),
+                        **{j: float(record[f"errors/{prefix}_{j}"]) for j in JOINTS})
+    for field, name in (("joints", prefix), ("raw", f"{prefix}_raw")):
+        for j in JOINTS:
+            if f"errors/{name}_{j}_ci_lo" in record:  # (records written before issue 27 have the mean only)
+                getattr(msg, field)[j].CopyFrom(pb.JointTest(**{
+                    key: float(record[f"errors/{name}_{j}{suffix}"]) for key, suffix in STAT_SUFFIXES.items()}))
+    return msg
 
 
 def change_key(snap: dict[str, Any]) -> tuple:
     """What WatchStatus compares: everything but clocks and rolling means."""
     workers = tuple((i, w["state"], w.get("episodes"), w.get("restarts")) for i, w in
                     sorted(snap.get("workers", {}).items()))
-    tests = snap.get("tests") or {}
+    tests, large = snap.get("tests") or {}, snap.get("large_test") or {}
     return (snap.get("run_state"), snap.get("version"), str(snap.get("counters")), workers, tests.get("step"),
-            snap.get("stop_reason"))
+            large.get("step"), snap.get("stop_reason"))
 
 
 class StatusServicer(pb_grpc.StatusServiceServicer):

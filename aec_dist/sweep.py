@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, worker_cpus
 from aec_dist.hardware import machine
 from aec_dist.learner.checkpoint import CheckpointError
 from aec_dist.learner.update import PrecisionError
@@ -130,7 +130,8 @@ def trial_cpus(config: Config) -> list[dict]:
     from aec_dist.param_server import server
 
     learner, gpus = server.learner_cpus(config), server.learner_gpus(config)
-    return [{"CPU": 1}] * config.workers + ([{"CPU": learner} | ({"GPU": gpus} if gpus else {})] if learner else [])
+    return ([{"CPU": worker_cpus(config.cpus_per_worker)}] * config.workers
+            + ([{"CPU": learner} | ({"GPU": gpus} if gpus else {})] if learner else []))
 
 
 # --- one trial (runs in Ray Tune's trial actor) ---
@@ -191,16 +192,25 @@ def _train(cfg: Config, reserved) -> dict:
                                                            if not completed else "had no final evaluation"))
         status = launcher.run.status
         return {"name": run_dir.name, "episodes": status["counters"]["episodes"], "version": ckpt["version"],
-                "final_test": launcher.run.final_test, "train_s": time.time() - start,
+                "final_test": slim_test(launcher.run.final_test), "train_s": time.time() - start,
                 "episodes_per_s": (status["counters"]["episodes"] - first) / max(time.time() - start, 1e-9)}
     finally:
         launcher.shutdown()
         status_server.stop()
 
 
+def slim_test(test: dict) -> dict:
+    """A test result without its runs (every run's error stays in the trial's tests.jsonl)."""
+    out = {k: v for k, v in test.items() if k not in ("final", "raw")}
+    if "raw" in test:
+        out["raw"] = slim_test(test["raw"])
+    return out
+
+
 def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
-    """The paper's claims on the trial's final weights, and the test error on another
-    stimulus set (generalisation) if one is given; on the nominal head, as aec_dist.evaluate."""
+    """The paper's claims on the trial's final weights (the tested policy's: averaged with
+    --ema-decay; n_stimuli 0: none), and the large test on another stimulus set
+    (generalisation) if one is given; on the nominal head, as aec_dist.evaluate."""
     from aec_dist import evaluate
     from aec_dist.learner import checkpoint, evaluation
     from aec_dist.learner.agent import Agent
@@ -208,19 +218,21 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     from aec_dist.sim.env import BinocularHeadEnv
 
     ckpt = checkpoint.load(cfg.run_dir)
+    weights = ckpt.weights if ckpt.averaged is None else ckpt.averaged
     config = cfg.replace(tensorboard=False)
-    out = {"claims": evaluate.claims(evaluate.run_protocol(config, ckpt.weights, n_stimuli)),
-           "protocol_stimuli": n_stimuli}
+    out: dict = {"protocol_stimuli": n_stimuli}
+    if n_stimuli:
+        out["claims"] = evaluate.claims(evaluate.run_protocol(config, weights, n_stimuli))
     if cross_stimuli:
         other = "" if cross_stimuli == BUILTIN else cross_stimuli
         env = BinocularHeadEnv(config.replace(stimuli=other))
         net = AECNet()
-        net.set_flat(ckpt.weights)
+        net.set_flat(weights)
         try:
-            test = evaluation.test_error(env, Agent(net), n_stimuli=cfg.eval_stimuli, distance=cfg.eval_distance)
+            test = evaluation.test_error(env, Agent(net), n_stimuli=cfg.eval_large_stimuli, distance=cfg.eval_distance)
         finally:
             env.close()
-        out["cross_test"] = {"stimuli": other or "built-in", **{j: test[j] for j in JOINTS}}
+        out["cross_test"] = {"stimuli": other or "built-in", **slim_test(test)}
     return out
 
 
@@ -419,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
                        help=f"also test each trial on this stimulus set (generalisation to unseen images; "
                        f"'{BUILTIN}': the photos bundled with scikit-image)")
     sweep.add_argument("--protocol-stimuli", type=int, default=20,
-                       help="test stimuli of the after-training protocol (claims; default 20, the paper's)")
+                       help="test stimuli of the after-training protocol (claims; default 20, the paper's; 0: none)")
     sweep.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as the cluster holds)")
     sweep.add_argument("--resume", default="", metavar="SWEEP_DIR", dest="resume_sweep",
                        help="continue an interrupted sweep with its own settings (no other flag)")
@@ -493,8 +505,8 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
     if (sweep_dir / SWEEP_FILE).is_file():
         raise SweepError(f"{args.sweep_dir} holds a sweep already: continue it with --resume {args.sweep_dir}, "
                          "or choose another --sweep-dir")
-    if args.max_concurrent < 0 or args.protocol_stimuli < 1:
-        raise SweepError("--max-concurrent must be >= 0 and --protocol-stimuli >= 1")
+    if args.max_concurrent < 0 or args.protocol_stimuli < 0:
+        raise SweepError("--max-concurrent and --protocol-stimuli must be >= 0")
     if args.cross_stimuli and args.cross_stimuli != BUILTIN:
         try:
             StimulusSet(args.cross_stimuli)

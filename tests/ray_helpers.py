@@ -22,7 +22,8 @@ cluster included: with no --address, a launch joins a running cluster)."""
 def tiny() -> list[str]:
     """Flags that make a run cheap (small batches, one test stimulus) and give it a free
     gRPC port."""
-    return ["--batch-size", "20", "--buffer-size", "100", "--eval-stimuli", "1", "--log-every", "1",
+    return ["--batch-size", "20", "--buffer-size", "100", "--eval-stimuli", "1", "--eval-large-stimuli", "1",
+            "--log-every", "1",
             "--no-tensorboard", "--grpc-address", f"127.0.0.1:{free_port()}"]
 
 

@@ -24,7 +24,7 @@ FIGURES = ["reconstruction_vs_error.png", "reconstruction_by_scale.png", "policy
 def run_dir(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     logger = JsonlLogger(run / "metrics.jsonl")
-    trainer = Trainer(Config(seed=2, batch_size=20, buffer_size=100, eval_stimuli=1, eval_every=2,
+    trainer = Trainer(Config(seed=2, batch_size=20, buffer_size=100, eval_stimuli=1, eval_large_stimuli=1, eval_every=2,
                              torch_threads=1), logger)
     try:
         trainer.run(episodes=4, progress=False)

@@ -129,7 +129,8 @@ def test_a_learner_mode_run_learns(tmp_path):
     from aec_dist.sim.env import BinocularHeadEnv
 
     out = launch(["--workers", "1", "--mode", "learner", "--episodes", "200", "--eval-every", "0", "--eval-stimuli",
-                  "4", "--seed", "1", "--no-tensorboard", "--run-dir", "run"], cwd=tmp_path, timeout=400)
+                  "4", "--eval-large-stimuli", "4", "--seed", "1", "--no-tensorboard", "--run-dir", "run"],
+                 cwd=tmp_path, timeout=400)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
     assert "updates on cpu " in out.stdout  # no GPU here: --learner-device auto resolves to the CPU

@@ -57,7 +57,8 @@ def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path
     cmd = [sys.executable, "-m", "aec_dist.sweep"]
     proc = subprocess.Popen(
         [*cmd, "--sweep-dir", str(sweep_dir), "--seeds", "1-2", "--workers", "1", "--episodes", "40",
-         "--eval-every", "0", "--eval-stimuli", "1", "--protocol-stimuli", "1", "--checkpoint-every", "5",
+         "--eval-every", "0", "--eval-stimuli", "1", "--eval-large-stimuli", "1", "--protocol-stimuli", "1",
+         "--checkpoint-every", "5",
          "--max-concurrent", "1", "--batch-size", "50", "--no-tensorboard", *EMBEDDED],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

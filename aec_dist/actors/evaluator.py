@@ -1,9 +1,10 @@
-"""The evaluator: the SPEC §9 test error of the newest weights, off the training path.
+"""The evaluator: the test error (SPEC §9) of the newest weights, off the training path.
 
-The launcher asks for an evaluation every `eval_every` episodes (one at a time) and
-once at the end; the evaluator fetches the newest weights, measures, and reports to the
-parameter server, which logs the result. It reserves no CPU, so on a full machine it
-shares the workers' cores while it runs (~20 s per evaluation here).
+The launcher asks for an evaluation every `eval_every` episodes (one at a time), a large
+one every `eval_large_every` and at the end; the evaluator fetches the newest weights
+(and the averaged ones, with --ema-decay), measures, and reports to the parameter
+server, which logs the result. It reserves no CPU, so on a full machine it shares the
+workers' cores while it runs.
 """
 
 from __future__ import annotations
@@ -31,27 +32,43 @@ class Evaluator:
         self.net = AECNet()
         self.agent = Agent(self.net)
 
-    def evaluate(self) -> dict:
-        """Test the newest weights, labelled with their version and the episode count."""
+    def evaluate(self, large: bool = False) -> dict:
+        """Test the newest weights, labelled with their version and the episode count: the
+        periodic test (eval_stimuli stimuli) or a large one (eval_large_stimuli). With
+        --ema-decay the averaged weights are the tested policy, and (--eval-raw) the raw
+        ones are tested beside them."""
         start = time.perf_counter()
-        episode = ray.get(self.server.status.remote())["counters"]["episodes"]
-        tag, ref = ray.get(self.server.latest.remote())
-        self.net.set_flat(fetch_weights(ref))
         cfg = self.config
+        episode = ray.get(self.server.status.remote())["counters"]["episodes"]
         perturbation = self.schedule.index_at(episode)  # the head as the workers have it now
         self.env.set_perturbation(self.schedule.state(perturbation))
-        result = test_error(self.env, self.agent, n_stimuli=cfg.eval_stimuli, distance=cfg.eval_distance)
-        result.update(version=tag.version, episode=episode, seconds=time.perf_counter() - start,
-                      perturbation=perturbation)
+        weights = [("averaged", self.server.averaged_weights)] if cfg.ema_decay else []
+        if not cfg.ema_decay or cfg.eval_raw:
+            weights.append(("raw", self.server.latest))
+        n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
+        results = {}
+        for kind, source in weights:  # the raw weights after the averaged: their frames are mostly cached
+            tag, ref = ray.get(source.remote())
+            self.net.set_flat(fetch_weights(ref))
+            results[kind] = test_error(self.env, self.agent, n_stimuli=n, distance=cfg.eval_distance)
+            results[kind]["version"] = tag.version
+        kind, *_ = results
+        result = {**results[kind], "weights": kind, "large": large, "episode": episode,
+                  "seconds": time.perf_counter() - start, "perturbation": perturbation}
+        if kind != "raw" and "raw" in results:
+            result["raw"] = results["raw"]
         ray.get(self.server.report_test.remote(result))
         return result
 
 
-def create(config: Config, server_name: str, run_id: str, node_id: str):
-    """On the launcher's node, hard-pinned for the parameter server's reason (see there)."""
+def create(config: Config, server_name: str, run_id: str, node_id: str, kind: str = "periodic"):
+    """On the launcher's node, hard-pinned for the parameter server's reason (see there).
+    kind "periodic" (the curve's tests) or "large" (the large ones: an actor of their own,
+    so a long large test never delays the curve's)."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     actor_class = ray.remote(Evaluator)
     return actor_class.options(
-        name=f"aec-evaluator-{run_id}", num_cpus=0, max_restarts=-1, max_task_retries=-1,
+        name=f"aec-evaluator-{run_id}" if kind == "periodic" else f"aec-{kind}-evaluator-{run_id}", num_cpus=0,
+        max_restarts=-1, max_task_retries=-1,
         scheduling_strategy=NodeAffinitySchedulingStrategy(node_id=node_id, soft=False)).remote(config, server_name)

@@ -27,7 +27,7 @@ import numpy as np
 import ray
 import torch
 
-from aec_dist.config import Config
+from aec_dist.config import Config, worker_cpus
 from aec_dist.interfaces import Push, PushReply, WeightsTag
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.networks import AECNet
@@ -127,7 +127,8 @@ class SimulatorWorker:
                 grad, metrics, drawn, sharded = None, {}, self.buffer.draw(self.rng, cfg.batch_size), {}
             else:
                 grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size),
-                                                  cfg.precision)
+                                                  cfg.precision, huber_delta=cfg.huber_delta,
+                                                  critic_clip=cfg.critic_clip)
                 encoded, drawn, sharded = encode_gradient(grad, cfg.wire), None, {}
                 if self.spans:  # each shard fetches its slice from this process's object store
                     sharded = {"gradient_refs": [ray.put(encoded[lo:hi]) for lo, hi in self.spans],
@@ -154,11 +155,12 @@ class SimulatorWorker:
 
 
 def create(config: Config, index: int, server_name: str, placement_group, bundle: int, run_id: str):
-    """Worker `index` in bundle `bundle` of a placement group of the run (1 CPU each)."""
+    """Worker `index` in bundle `bundle` of a placement group of the run (cpus_per_worker each)."""
     from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
     actor_class = ray.remote(SimulatorWorker)
     return actor_class.options(
-        name=f"aec-worker-{index}-{run_id}", num_cpus=1, max_restarts=-1, max_task_retries=-1,
+        name=f"aec-worker-{index}-{run_id}", num_cpus=worker_cpus(config.cpus_per_worker), max_restarts=-1,
+        max_task_retries=-1,
         scheduling_strategy=PlacementGroupSchedulingStrategy(placement_group, placement_group_bundle_index=bundle),
     ).remote(config, index, server_name)

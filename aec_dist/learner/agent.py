@@ -89,10 +89,22 @@ class Episode:
     seconds: dict[str, float] = field(default_factory=dict)
     """Where the episode's time went: "sim" (simulator: joints, render, retina), "act"
     (the networks' looks and the rewards)."""
+    limit_hits: int = 0
+    """Iterations that ended with pan or tilt at its range limit."""
+    crop: str = ""
+    """The stimulus shown (image and turn, e.g. "coffee@90deg") and the worker's crop count."""
+    texture: int = 0
 
-    def summary(self) -> dict[str, float]:
-        """Per-episode numbers for the logs (errors at the episode's end, under epsilon-greedy)."""
-        out = {f"errors/train_{j}": float(abs(self.errors[-1, i])) for i, j in enumerate(JOINTS)}
+    def summary(self) -> dict[str, float | str]:
+        """Per-episode numbers for the logs (errors at the episode's end, under epsilon-greedy),
+        and what a burst of the losses may follow: the largest retinal slip (pan or tilt
+        speed error) and vergence error within the episode, joint-limit hits, the crop."""
+        out: dict[str, float | str] = {f"errors/train_{j}": float(abs(self.errors[-1, i]))
+                                       for i, j in enumerate(JOINTS)}
+        out.update({"episode/max_slip": float(np.abs(self.errors[:, :2]).max()),
+                    "episode/max_vergence_error": float(np.abs(self.errors[:, 2]).max()),
+                    "episode/limit_hits": self.limit_hits, "episode/texture": self.texture,
+                    "episode/crop": self.crop})
         out.update({f"rewards/{j}": float(self.rewards[:, i].mean()) for i, j in enumerate(JOINTS)})
         out.update({f"losses/episode_{k}": v for k, v in self.losses.items()})
         out.update({f"perf/{k}_s": v for k, v in self.seconds.items()})
@@ -112,11 +124,13 @@ def play_episode(env: BinocularHeadEnv, agent: Agent, rng: np.random.Generator, 
     errors = [list(env.errors().values())]
     loss_sum = {"parvo": 0.0, "magno": 0.0}
     truncated = False
+    limit, hits = env.head.pan_tilt_limit, 0
     while not truncated:
         action = choose(look.q, epsilon, rng)
         t0 = clock()
         _, _, _, truncated, info = env.step(action)
         t1 = clock()
+        hits += abs(env.head.state.pan) >= limit or abs(env.head.state.tilt) >= limit
         after = agent.look(env.magno())
         sim_s, act_s = sim_s + t1 - t0, act_s + clock() - t1
         r_magno = reward(reward_kind, reward_scale, look.loss["magno"], after.loss["magno"])
@@ -131,4 +145,5 @@ def play_episode(env: BinocularHeadEnv, agent: Agent, rng: np.random.Generator, 
     n = len(actions)
     return Episode(magno=np.stack(states), actions=np.array(actions, dtype=np.int64),
                    rewards=np.array(rewards, dtype=np.float32), errors=np.array(errors),
-                   losses={k: v / n for k, v in loss_sum.items()}, seconds={"sim": sim_s, "act": act_s})
+                   losses={k: v / n for k, v in loss_sum.items()}, seconds={"sim": sim_s, "act": act_s},
+                   limit_hits=int(hits), crop=env.stimulus_name, texture=env.textures_loaded)

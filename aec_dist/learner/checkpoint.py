@@ -44,6 +44,8 @@ class Checkpoint:
     """episodes, updates_applied, updates_dropped, ... (whatever the trainer counts)."""
     run_id: str = ""
     """The run that wrote it (a restarted parameter server reloads only its own run's)."""
+    averaged: np.ndarray | None = None
+    """The Polyak-averaged weights of the tested policy (--ema-decay); None without."""
 
 
 def _digest(tensors: list[torch.Tensor]) -> str:
@@ -68,6 +70,9 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
         "counters": {k: int(v) for k, v in ckpt.counters.items()}, "run_id": str(ckpt.run_id),
         "sha256": _digest([weights, m, v]),
     }
+    if ckpt.averaged is not None:  # its own digest: a reader that predates it checks the rest alike
+        averaged = torch.from_numpy(np.ascontiguousarray(ckpt.averaged, dtype=np.float32))
+        payload.update(averaged=averaged, averaged_sha256=_digest([averaged]))
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -127,10 +132,16 @@ def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | 
                               f"({len(layout)} tensors, {n} parameters) than this one")
     if not torch.isfinite(weights).all():
         raise CheckpointError(f"{path} holds non-finite weights")
+    averaged = payload.get("averaged")
+    if averaged is not None:
+        if (not isinstance(averaged, torch.Tensor) or averaged.dtype != torch.float32 or averaged.shape != (n,)
+                or _digest([averaged]) != payload.get("averaged_sha256")):
+            raise CheckpointError(f"{path} is corrupt: its averaged weights do not match their shape or checksum")
+        averaged = averaged.numpy().copy()
     try:
         config = Config.from_dict(payload["config"], source=str(path))
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{path} has an invalid config: {e}") from e
     return Checkpoint(config=config, version=version, weights=weights.numpy().copy(),
                       adam={"step": step, "exp_avg": m, "exp_avg_sq": v}, layout=layout,
-                      counters={k: int(c) for k, c in counters.items()}, run_id=run_id)
+                      counters={k: int(c) for k, c in counters.items()}, run_id=run_id, averaged=averaged)

@@ -12,17 +12,24 @@ from collections.abc import Callable
 
 import numpy as np
 
+from aec_dist.interfaces import STAT_SUFFIXES
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.networks import CRITIC_PATHWAY
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import ACTIONS, JOINTS
 
-TEST_STARTS = (-4.0, -2.0, 2.0, 4.0)
+PAPER_STARTS = tuple(e for e in np.round(np.arange(-4.0, 4.01, 0.5), 2).tolist() if e != 0)
+"""The test's 16 start errors, ±0.5 ... ±4 (the paper's figure caption, the authors' test configuration)."""
+SPEC_STARTS = (-4.0, -2.0, 2.0, 4.0)
+"""The 4 starts of the paper's text and of this project's earlier results: the `_4start` value."""
 CONTROLLED_ERRORS = tuple(np.round(np.arange(-8.0, 8.01, 0.5), 2).tolist())
 BEHAVIOUR_STARTS = tuple(np.round(np.arange(-4.0, 4.01, 0.5), 2).tolist())
-EVAL_FRAME_CACHE = 10_000
-"""Retina frames a periodic evaluator's simulator keeps between evaluations (~120 MB; see
-BinocularHeadEnv's frame_cache)."""
+BOOTSTRAP_RESAMPLES = 2000
+CONFIDENCE = 0.90
+EVAL_FRAME_CACHE = 30_000
+"""Retina frames a periodic evaluator's simulator keeps between evaluations (~360 MB, 12 KiB
+each; see BinocularHeadEnv's frame_cache): a periodic test renders up to 20 x 48 x 11 =
+10 560, and the raw weights' test beside the averaged ones repeats most of them."""
 
 Progress = Callable[[int, int], None] | None
 
@@ -32,47 +39,102 @@ def _lockstep(env: BinocularHeadEnv, agent: Agent, cases: list[tuple[str, float]
     """For each (joint, start error): that joint's error at iterations 0..iterations under
     the greedy policy. All cases show the same stimulus and play in lockstep: one batched
     look per iteration (the same greedy actions as one look per case), one simulator whose
-    state switches between the cases (renders are per case, the texture is loaded once)."""
+    state switches between the cases (renders are per case, the texture is loaded once).
+    The last iteration's move renders nothing: no decision reads what it shows."""
     states, trajectories = [], []
     for joint, error in cases:
         env.reset(options={"stimulus": stimulus, "distance": distance, f"{joint}_error": error})
         trajectories.append([env.errors()[joint]])
         states.append(env.episode_state())
-    for _ in range(iterations):
+    for t in range(iterations):
         q = agent.look(np.stack([s.magno for s in states])).q  # (cases, 3 joints, 9)
+        last = t == iterations - 1
         for i, (joint, _) in enumerate(cases):
             env.restore(states[i])
-            env.step(q[i].argmax(axis=1))
+            if last:
+                env.move(q[i].argmax(axis=1))
+            else:
+                env.step(q[i].argmax(axis=1))
+                states[i] = env.episode_state()
             trajectories[i].append(env.errors()[joint])
-            states[i] = env.episode_state()
     return trajectories
 
 
-def _runs(env, agent, starts, n_stimuli, distance, iterations, progress: Progress):
+def _runs(env, agent, starts, n_stimuli, distance, iterations, progress: Progress, first_stimulus: int = 0):
     """errors[joint][start][stimulus] = trajectory; per stimulus, all joints and starts in lockstep."""
     out = {j: [[None] * n_stimuli for _ in starts] for j in JOINTS}
     cases = [(joint, start) for joint in JOINTS for start in starts]
     for k in range(n_stimuli):
-        for (joint, start), trajectory in zip(cases, _lockstep(env, agent, cases, k, distance, iterations)):
+        for (joint, start), trajectory in zip(cases, _lockstep(env, agent, cases, first_stimulus + k, distance,
+                                                                iterations)):
             out[joint][starts.index(start)][k] = trajectory
         if progress:
             progress((k + 1) * len(cases), n_stimuli * len(cases))
     return out
 
 
+def bootstrap_interval(per_stimulus: np.ndarray, confidence: float = CONFIDENCE,
+                       resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float, float]:
+    """The percentile bootstrap interval of the mean over stimuli (stimuli resampled with
+    replacement; each stimulus's mean over the fixed starts), and the bootstrap sd of that
+    mean. Seeded: the same errors give the same interval."""
+    per_stimulus = np.asarray(per_stimulus, dtype=float)
+    n = len(per_stimulus)
+    if n < 2:
+        m = float(per_stimulus.mean()) if n else float("nan")
+        return m, m, 0.0
+    means = per_stimulus[np.random.default_rng(0).integers(0, n, (resamples, n))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return float(lo), float(hi), float(means.std())
+
+
+def summarise(final: np.ndarray, starts: tuple[float, ...]) -> dict:
+    """The test's statistics for one joint. final: (starts, stimuli) absolute errors after
+    the test's iterations. mean is the paper's figure statistic (every start, every
+    stimulus), mean_4start the same on SPEC_STARTS only; within_1 the fraction of runs
+    below 1; ci_lo/ci_hi the CONFIDENCE bootstrap interval of the mean over stimuli."""
+    final = np.abs(np.asarray(final, dtype=float))
+    per_stimulus = final.mean(axis=0)
+    lo, hi, sd = bootstrap_interval(per_stimulus)
+    four = [i for i, s in enumerate(starts) if s in SPEC_STARTS]
+    return {"mean": float(final.mean()), "mean_4start": float(final[four].mean()) if four else float("nan"),
+            "median": float(np.median(final)), "within_1": float((final < 1).mean()), "ci_lo": lo, "ci_hi": hi,
+            "sd_of_mean": sd, "n_stimuli": int(final.shape[1]),
+            "by_start": {str(s): float(v) for s, v in zip(starts, final.mean(axis=1))},
+            "by_stimulus": per_stimulus.tolist()}
+
+
 def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, distance: float = 2.0,
-               iterations: int = 10, progress: Progress = None) -> dict:
-    """Mean absolute error after `iterations` greedy iterations from errors -4, -2, 2, 4,
-    per joint (px for vergence, px/iteration for pan and tilt). Sub-pixel: all < 1."""
-    runs = _runs(env, agent, TEST_STARTS, n_stimuli, distance, iterations, progress)
-    result: dict = {"starts": list(TEST_STARTS), "n_stimuli": n_stimuli, "distance": distance,
-                    "iterations": iterations, "by_start": {}, "by_stimulus": {}}
+               iterations: int = 10, starts: tuple[float, ...] = PAPER_STARTS, progress: Progress = None) -> dict:
+    """The test error (SPEC §9): per joint, the absolute error after `iterations` greedy
+    iterations from every start error on each of the first n_stimuli test stimuli (px for
+    vergence, px/iteration for pan and tilt; sub-pixel: all < 1). result[joint] is the
+    paper's statistic (the mean over starts and stimuli), result["stats"][joint] its
+    median, fraction within 1, bootstrap interval and the 4-start value, result["final"]
+    [joint][start][stimulus] every run's error."""
+    runs = _runs(env, agent, starts, n_stimuli, distance, iterations, progress)
+    result: dict = {"starts": list(starts), "n_stimuli": n_stimuli, "distance": distance, "iterations": iterations,
+                    "stats": {}, "final": {}}
     for joint in JOINTS:
-        final = np.abs(np.array([[traj[-1] for traj in per_start] for per_start in runs[joint]]))  # (starts, stimuli)
-        result[joint] = float(final.mean())
-        result["by_start"][joint] = {str(s): float(v) for s, v in zip(TEST_STARTS, final.mean(axis=1))}
-        result["by_stimulus"][joint] = final.mean(axis=0).tolist()
+        final = np.array([[traj[-1] for traj in per_start] for per_start in runs[joint]])  # (starts, stimuli)
+        result["final"][joint] = final.tolist()
+        result["stats"][joint] = summarise(final, tuple(starts))
+        result[joint] = result["stats"][joint]["mean"]
     return result
+
+
+def test_record(result: dict) -> dict[str, float]:
+    """An evaluation's numbers for the log (the Evaluator's result: a test_error result with
+    "large", and "raw" for the raw weights tested beside averaged ones): errors/test_{joint}
+    {suffix} for a periodic test of the tested weights, errors/large_test_... for a large
+    one, and errors/test_raw_... / errors/large_test_raw_... for the raw weights."""
+    prefix = "large_test" if result.get("large") else "test"
+    out: dict[str, float] = {}
+    for name, stats in [(prefix, result["stats"])] + ([(f"{prefix}_raw", result["raw"]["stats"])]
+                                                       if result.get("raw") else []):
+        for j in JOINTS:
+            out.update({f"errors/{name}_{j}{suffix}": float(stats[j][key]) for key, suffix in STAT_SUFFIXES.items()})
+    return out
 
 
 def controlled_error_set(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, distance: float = 2.0,

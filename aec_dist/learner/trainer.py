@@ -16,10 +16,10 @@ import torch
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
-from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
-from aec_dist.learner.networks import init_weights
+from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error, test_record
+from aec_dist.learner.networks import AECNet, init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, compute_gradients
+from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor
 from aec_dist.logs import Logger
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
@@ -36,6 +36,7 @@ class Trainer:
         self.version = 0
         self.episodes = 0
         self.adam = Adam(self.net.sizes, self.net.n_ae_params, config.ae_lr, config.critic_lr)
+        self.average = Polyak(self.flat, config.ema_decay) if config.ema_decay else None
         self.buffer = ReplayBuffer(config.buffer_size, patches=True)
         self.rng = worker_rng(config.seed, 0)  # the same stream as distributed worker 0
         self.env = BinocularHeadEnv(config)
@@ -57,8 +58,11 @@ class Trainer:
         self.buffer.add(episode.magno, episode.actions, episode.rewards)
         t1 = time.perf_counter()
         batch = self.buffer.sample(self.rng, cfg.batch_size)
-        grad, metrics = compute_gradients(self.net, batch, cfg.precision)
-        self.adam.step(self.flat, grad)
+        grad, metrics = compute_gradients(self.net, batch, cfg.precision, huber_delta=cfg.huber_delta,
+                                          critic_clip=cfg.critic_clip)
+        self.adam.step(self.flat, grad, lr_factor(cfg.lr_schedule, cfg.lr_final, self.version + 1, cfg.episodes))
+        if self.average is not None:
+            self.average.update(self.flat)
         self.net.set_flat(self.flat)
         self.version += 1
         self.episodes += 1
@@ -67,11 +71,25 @@ class Trainer:
         metrics.update({"perf/episode_s": t1 - t0, "perf/update_s": t2 - t1})
         return metrics
 
-    def evaluate(self, progress: Callable[[int, int], None] | None = None) -> dict:
+    def evaluate(self, progress: Callable[[int, int], None] | None = None, large: bool = False) -> dict:
+        """The test of the tested policy (the averaged weights with --ema-decay; the raw ones
+        beside them with --eval-raw), as the distributed evaluator reports it."""
         cfg = self.config
-        self.last_test = test_error(self.eval_env, self.agent, n_stimuli=cfg.eval_stimuli,
-                                    distance=cfg.eval_distance, progress=progress)
-        self.last_test["episode"] = self.episodes
+        n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
+        tested = {}
+        if self.average is not None:
+            net = AECNet()
+            net.set_flat(self.average.avg)
+            tested["averaged"] = test_error(self.eval_env, Agent(net), n_stimuli=n, distance=cfg.eval_distance,
+                                            progress=progress)
+        if self.average is None or cfg.eval_raw:
+            tested["raw"] = test_error(self.eval_env, self.agent, n_stimuli=n, distance=cfg.eval_distance,
+                                       progress=progress)
+        kind, *_ = tested
+        self.last_test = {**tested[kind], "weights": kind, "large": large, "episode": self.episodes,
+                          "version": self.version}
+        if kind != "raw" and "raw" in tested:
+            self.last_test["raw"] = tested["raw"]
         return self.last_test
 
     def run(self, episodes: int | None = None, progress: bool = True) -> dict | None:
@@ -98,12 +116,13 @@ class Trainer:
                       flush=True)
         if total:
             self._log_test()
+            self._log_test(large=True)
         return self.last_test
 
-    def _log_test(self) -> None:
+    def _log_test(self, large: bool = False) -> None:
         t = time.perf_counter()
-        test = self.evaluate()
-        values = {f"errors/test_{j}": test[j] for j in JOINTS}
+        test = self.evaluate(large=large)
+        values = test_record(test)
         values["perf/eval_s"] = time.perf_counter() - t
         if self.logger:
             self.logger.write(values, self.episodes)
@@ -112,7 +131,8 @@ class Trainer:
     def checkpoint(self) -> checkpoint.Checkpoint:
         return checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
                                      adam=self.adam.state_dict(), layout=self.net.layout,
-                                     counters={"episodes": self.episodes})
+                                     counters={"episodes": self.episodes},
+                                     averaged=None if self.average is None else self.average.avg.copy())
 
     def save(self, path: str | Path) -> Path:
         return checkpoint.save(self.checkpoint(), path)
@@ -123,6 +143,9 @@ class Trainer:
         self.net.set_flat(self.flat)
         self.adam.load_state_dict(ckpt.adam)
         self.version = ckpt.version
+        if self.config.ema_decay:
+            self.average = Polyak(self.flat if ckpt.averaged is None else ckpt.averaged, self.config.ema_decay,
+                                  updates=ckpt.version)
         self.episodes = ckpt.counters.get("episodes", 0)
 
     def close(self) -> None:

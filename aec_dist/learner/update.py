@@ -8,6 +8,7 @@ single-process trainer (both) or a test.
 from __future__ import annotations
 
 import functools
+import math
 import os
 import warnings
 from typing import Any
@@ -248,8 +249,8 @@ def q_values(net: AECNet, codes: dict[str, list[torch.Tensor]]) -> dict[str, tor
     return {j: net.critic[j]([c.detach() for c in codes[CRITIC_PATHWAY[j]]]) for j in JOINTS}
 
 
-def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str = "fp32"
-                      ) -> tuple[np.ndarray, dict[str, float]]:
+def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str = "fp32", *,
+                      huber_delta: float = 1.0, critic_clip: float = 0.0) -> tuple[np.ndarray, dict[str, float]]:
     """The gradient of all losses (both pathways' reconstruction losses, the three
     critics' Huber losses) w.r.t. the net's parameters, as one float32 vector in the
     net's layout order, and the loss values (`losses/...`).
@@ -304,16 +305,58 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
     for i, (joint, q) in enumerate(q_by_joint.items()):
         taken = q.float().gather(1, actions[:, i:i + 1]).squeeze(1)
         if draws is None:
-            loss = F.huber_loss(taken, rewards[:, i])  # gamma = 0: the target is the reward
+            loss = F.huber_loss(taken, rewards[:, i], delta=huber_delta)  # gamma = 0: the target is the reward
         else:
-            loss = (F.huber_loss(taken, rewards[:, i], reduction="none") * draws).sum() / draws.sum()
+            loss = (F.huber_loss(taken, rewards[:, i], reduction="none", delta=huber_delta) * draws).sum() / draws.sum()
         critic_loss.append(loss)
         metrics[f"losses/critic_{joint}"] = float(loss.detach())
     critic_params = list(net.critic.parameters())
-    critic_grads = torch.autograd.grad(sum(critic_loss), critic_params)
+    critic_grads = list(torch.autograd.grad(sum(critic_loss), critic_params))
+    # each critic's gradient comes from its own loss only: norms (and clipping) per joint
+    offset = 0
+    for joint in JOINTS:
+        n = len(list(net.critic[joint].parameters()))
+        group = critic_grads[offset:offset + n]
+        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in group])))
+        metrics[f"grads/critic_{joint}_norm"] = norm
+        if critic_clip > 0 and norm > critic_clip:
+            critic_grads[offset:offset + n] = [g * (critic_clip / norm) for g in group]
+        offset += n
+    for pathway in PATHWAYS:
+        metrics[f"grads/ae_{pathway}_norm"] = float(torch.linalg.vector_norm(torch.stack(
+            [torch.linalg.vector_norm(g) for scale in SCALES for g in grads[f"{pathway}_{scale}"]])))
     flat = torch.cat([g.reshape(-1) for name in net.ae for g in grads[name]]
                      + [g.reshape(-1) for g in critic_grads])
     return flat.cpu().numpy(), metrics
+
+
+def lr_factor(schedule: str, final: float, step: int, total: int) -> float:
+    """The learning rates' factor at update `step` (1-based) of `total`: 1 throughout for
+    "constant"; from 1 down to `final` at `total` (and after) for "linear" and "cosine"."""
+    if schedule == "constant" or total <= 0:
+        return 1.0
+    x = min(max(step - 1, 0) / total, 1.0)
+    if schedule == "linear":
+        return 1.0 - (1.0 - final) * x
+    if schedule == "cosine":
+        return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * x))
+    raise ValueError(f"unknown lr_schedule {schedule!r}")
+
+
+class Polyak:
+    """The averaged weights of the tested policy: avg <- d avg + (1 - d) w after every update,
+    with d ramped up as min(decay, (1 + t) / (10 + t)) so early averages do not cling to the
+    random start (the usual warm-up of an exponential moving average)."""
+
+    def __init__(self, weights: np.ndarray, decay: float, updates: int = 0):
+        self.decay = decay
+        self.updates = updates
+        self.avg = np.array(weights, dtype=np.float32, copy=True)
+
+    def update(self, weights: np.ndarray) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        torch.from_numpy(self.avg).lerp_(torch.from_numpy(weights), 1.0 - d)
 
 
 class Adam:
@@ -345,8 +388,9 @@ class Adam:
         self._moments = [([self.exp_avg[t] for t in tensors], [self.exp_avg_sq[t] for t in tensors])
                          for tensors, _ in self.groups]
 
-    def step(self, params: np.ndarray, grad: np.ndarray) -> None:
-        """Update params (float32 numpy vector) in place; grad is only read."""
+    def step(self, params: np.ndarray, grad: np.ndarray, lr_scale: float = 1.0) -> None:
+        """Update params (float32 numpy vector) in place; grad is only read. lr_scale: the
+        learning-rate schedule's factor for this step (lr_factor)."""
         self.step_count += 1
         with warnings.catch_warnings():  # a read-only gradient (Ray's zero-copy) is only read
             warnings.simplefilter("ignore", UserWarning)
@@ -355,7 +399,7 @@ class Adam:
         for (tensors, lr), (exp_avg, exp_avg_sq) in zip(self.groups, self._moments):
             if tensors:
                 torch._fused_adam_([p_all[t] for t in tensors], [g_all[t] for t in tensors], exp_avg, exp_avg_sq, [],
-                                   [step] * len(tensors), lr=lr, beta1=self.betas[0], beta2=self.betas[1],
+                                   [step] * len(tensors), lr=lr * lr_scale, beta1=self.betas[0], beta2=self.betas[1],
                                    weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
     def state_dict(self) -> dict[str, Any]:

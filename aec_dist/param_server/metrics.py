@@ -33,6 +33,10 @@ class RunMetrics:
                                          "px or px/iteration", tag_keys=run + ("joint", "worker"))
         self.test_error = metrics.Gauge("aec_test_error", "SPEC 9 test error, px or px/iteration",
                                         tag_keys=run + ("joint",))
+        self.test_interval = metrics.Gauge("aec_test_error_interval", "Bounds of the test error's 90 % bootstrap "
+                                           "interval over stimuli", tag_keys=run + ("joint", "bound"))
+        self.test_within_1 = metrics.Gauge("aec_test_within_1", "Fraction of test runs ending within 1",
+                                           tag_keys=run + ("joint",))
         self.rate = metrics.Gauge("aec_throughput", "Per second over the last 30 s", tag_keys=run + ("kind",))
         self.workers = metrics.Gauge("aec_workers", "Workers the run has (changed by a resize)", tag_keys=run)
         self.bound = metrics.Gauge("aec_staleness_bound", "Gradients staler than this are dropped", tag_keys=run)
@@ -63,10 +67,17 @@ class RunMetrics:
         # Set again with every push: Ray's exporter drops a gauge series not recorded within
         # its export window, and evaluations come minutes apart (the test error vanished
         # from a live run's endpoint between them).
-        for j, value in self._test.items():
-            self.test_error.set(value, tags={**self.tags, "joint": j})
+        self._set_test()
 
-    def on_test(self, result: dict) -> None:
-        self._test = {j: result[j] for j in JOINTS}
-        for j, value in self._test.items():
-            self.test_error.set(value, tags={**self.tags, "joint": j})
+    def on_test(self, stats: dict) -> None:
+        """stats: the periodic test's statistics per joint (evaluation.curve_stats)."""
+        self._test = {j: stats[j] for j in JOINTS}
+        self._set_test()
+
+    def _set_test(self) -> None:
+        for j, s in self._test.items():
+            tags = {**self.tags, "joint": j}
+            self.test_error.set(s["mean"], tags=tags)
+            self.test_within_1.set(s["within_1"], tags=tags)
+            for bound in ("lo", "hi"):
+                self.test_interval.set(s[f"ci_{bound}"], tags={**tags, "bound": bound})

@@ -40,13 +40,13 @@ import ray
 from aec_dist.config import Config, staleness_bound
 from aec_dist.interfaces import Push, PushReply, Status, WeightsTag
 from aec_dist.learner import checkpoint
+from aec_dist.learner.evaluation import test_record
 from aec_dist.learner.networks import AECNet, Weights, init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, compute_gradients, resolve_precision
+from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor, resolve_precision
 from aec_dist.logs import JsonlLogger, TensorBoardLogger, WindowMeanLogger, read_jsonl, truncate_jsonl
 from aec_dist.param_server.metrics import RunMetrics
 from aec_dist.param_server.shard import create_shards, gather_state, shard_spans
-from aec_dist.sim.head import JOINTS
 from aec_dist.sim.perturb import Schedule
 from aec_dist.storage import RunStorage, Syncer
 
@@ -89,9 +89,10 @@ class ParameterServer:
                          "restarts": 0}
         self.restored_from = ""
         source = self._checkpoint_to_restore(resume)
+        averaged = None
         if source is not None:
             ckpt = checkpoint.load(source, expected_layout=self.layout)
-            self.flat, self.version = ckpt.weights, ckpt.version
+            self.flat, self.version, averaged = ckpt.weights, ckpt.version, ckpt.averaged
             self.adam.load_state_dict(ckpt.adam)
             self.counters.update(ckpt.counters)
             self.restored_from = str(source)
@@ -101,8 +102,11 @@ class ParameterServer:
         # --shards K: the weights and Adam state live in K shard actors from here on (self.flat
         # and self.adam keep the start state only); see shard.py
         self.shard_spans = shard_spans(config.shards, net) if config.shards > 1 else []
-        self.shards = (create_shards(self.shard_spans, net, self.flat, self.adam.state_dict(), config.ae_lr,
-                                     config.critic_lr, self.version, config.wire) if self.shard_spans else [])
+        self.shards = (create_shards(self.shard_spans, net, self.flat, self.adam.state_dict(), config, self.version,
+                                     averaged) if self.shard_spans else [])
+        # --ema-decay: the tested policy's averaged weights (in the shards, with --shards)
+        self.average = (Polyak(self.flat if averaged is None else averaged, config.ema_decay, updates=self.version)
+                        if config.ema_decay and not self.shards else None)
         self.shard_versions = [self.version] * len(self.shards)  # each shard's last confirmed apply
         self.shard_pids = ray.get([shard.pid.remote() for shard in self.shards]) if self.shards else []
         self._applies: collections.deque[list] = collections.deque()
@@ -130,6 +134,9 @@ class ParameterServer:
         self.history = self._history_from_log()
         self._block: list[dict[str, float]] = []
         self.log = JsonlLogger(log_path)  # every record: the source of truth
+        # every test's runs (joint x start x stimulus errors): apart, to keep the log's records small
+        truncate_jsonl(self.run_dir / "tests.jsonl", self.counters["episodes"])
+        self.test_runs = JsonlLogger(self.run_dir / "tests.jsonl")
         self.tensorboard = (WindowMeanLogger(TensorBoardLogger(
             self.run_dir / "tensorboard", purge_step=self.counters["episodes"] + 1 if source else None))
             if config.tensorboard else None)
@@ -161,13 +168,15 @@ class ParameterServer:
 
     def _history_from_log(self) -> dict[str, list]:
         """The curves so far, from the run's own log (after a restart)."""
-        history: dict[str, list] = {"tests": [], "losses": [], "perturbations": []}
+        history: dict[str, list] = {"tests": [], "large_tests": [], "losses": [], "perturbations": []}
         path = self.run_dir / "metrics.jsonl"
         if path.is_file():
             block: list[dict] = []
             for r in read_jsonl(path):
                 if "errors/test_pan" in r:
                     history["tests"].append(r)
+                elif "errors/large_test_pan" in r:
+                    history["large_tests"].append(r)
                 elif "perturbation/index" in r:
                     history["perturbations"].append(r["step"])
                 elif r.get("applied"):
@@ -218,7 +227,9 @@ class ParameterServer:
         if batch is not None:
             start = time.perf_counter()
             self.net.set_flat(self.flat)
-            gradient, losses = compute_gradients(self.net, batch, self.config.precision)
+            gradient, losses = compute_gradients(self.net, batch, self.config.precision,
+                                                 huber_delta=self.config.huber_delta,
+                                                 critic_clip=self.config.critic_clip)
             summary.update(losses)
             summary["perf/learner_update_s"] = time.perf_counter() - start
         with self._lock:
@@ -233,7 +244,11 @@ class ParameterServer:
                     self._applies.append([shard.apply.remote(self.version + 1, [ref])
                                           for shard, ref in zip(self.shards, push.gradient_refs)])
                 else:
-                    self.adam.step(self.flat, gradient)
+                    cfg = self.config
+                    self.adam.step(self.flat, gradient, lr_factor(cfg.lr_schedule, cfg.lr_final, self.version + 1,
+                                                                  cfg.episodes))
+                    if self.average is not None:
+                        self.average.update(self.flat)
                 self.version += 1
                 self.counters["updates_applied"] += 1
                 self.counters["episodes"] += 1
@@ -347,7 +362,9 @@ class ParameterServer:
             if self.tensorboard is not None:
                 self.tensorboard.write_through({k: v for k, v in record.items() if not isinstance(v, str)}, step)
             if metrics_args is not None:
-                self.metrics.on_test(metrics_args)
+                if metrics_args["stats"] is not None:  # a periodic test: the curve's gauges
+                    self.metrics.on_test(metrics_args["stats"])
+                self.test_runs.write(metrics_args["runs"], step)
         if save:
             self._save()
 
@@ -428,6 +445,18 @@ class ParameterServer:
             return WeightsTag(self.incarnation, self._published[0]), self._published[1]
 
     @ray.method(concurrency_group="control")
+    def averaged_weights(self) -> tuple[WeightsTag, list]:
+        """The tested policy's averaged weights (--ema-decay) now, as latest() gives the raw
+        ones (the evaluator asks once per test: one put, or each shard's span)."""
+        if not self.config.ema_decay:
+            raise ValueError("this run keeps no averaged weights (--ema-decay 0)")
+        with self._lock:
+            version = self.version
+            refs = ([shard.averaged.remote() for shard in self.shards] if self.shards
+                    else [ray.put(Weights(version=version, flat=self.average.avg))])
+        return WeightsTag(self.incarnation, version), refs
+
+    @ray.method(concurrency_group="control")
     def register(self, worker: int, node: str, pid: int, restarts: int = 0) -> dict[str, Any]:
         """A worker (re)starting: how often it restarted, and its mirrored replay buffer.
         `restarts` is the count the worker knew, for a server that restarted since."""
@@ -452,13 +481,21 @@ class ParameterServer:
 
     @ray.method(concurrency_group="control")
     def report_test(self, result: dict) -> None:
-        """The evaluator's SPEC §9 test error, at the episode and version it measured."""
-        values = {f"errors/test_{j}": result[j] for j in JOINTS}
+        """The evaluator's test (SPEC §9), at the episode and version it measured: its
+        statistics into the log and history, every run's error into tests.jsonl."""
+        values: dict[str, Any] = test_record(result)
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
-                       "perf/eval_s": result.get("seconds", 0.0), "eval/perturbation": result.get("perturbation", -1)})
+                       "perf/eval_s": result.get("seconds", 0.0), "eval/perturbation": result.get("perturbation", -1),
+                       "eval/large": int(bool(result.get("large"))), "eval/stimuli": result["n_stimuli"],
+                       "eval/weights": result.get("weights", "raw")})
         with self._lock:
-            self.history["tests"].append({"step": result["episode"], **values})
-        self._emit(("test", values, result["episode"], result, False))
+            self.history["large_tests" if result.get("large") else "tests"].append({"step": result["episode"], **values})
+        runs = {"step": result["episode"], "weights": result.get("weights", "raw"), "large": bool(result.get("large")),
+                "starts": result["starts"], "final": result["final"]}
+        if "raw" in result:
+            runs["raw_final"] = result["raw"]["final"]
+        self._emit(("test", values, result["episode"], {"stats": None if result.get("large") else result["stats"],
+                                                        "runs": runs}, False))
 
     @ray.method(concurrency_group="control")
     def save_checkpoint(self) -> dict:
@@ -475,10 +512,11 @@ class ParameterServer:
                     pending = [shard.state.remote() for shard in self.shards]
                 else:
                     weights, adam = self.flat.copy(), self.adam.state_dict()
+                    averaged = self.average.avg.copy() if self.average is not None else None
             if self.shards:
-                weights, adam = gather_state(ray.get(pending))
+                weights, adam, averaged = gather_state(ray.get(pending))
             ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
-                                         layout=self.layout, counters=counters, run_id=self.run_id)
+                                         layout=self.layout, counters=counters, run_id=self.run_id, averaged=averaged)
             try:
                 path = checkpoint.save(ckpt, self.ckpt_path)
             except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
@@ -509,9 +547,10 @@ class ParameterServer:
             counters, version, n_workers = dict(self.counters), self.version, self.n_workers
             worker_copies = {i: dict(w) for i, w in self.workers.items()}
             last_test = dict(self.history["tests"][-1]) if self.history["tests"] else None
+            last_large = dict(self.history["large_tests"][-1]) if self.history["large_tests"] else None
             throughput = self._throughput(now)
         total = sum(hist.values())
-        keys = {k for r in recent for k in r}
+        keys = {k for r in recent for k, v in r.items() if isinstance(v, (int, float))}
         latest = {k: float(np.mean([r[k] for r in recent if k in r])) for k in sorted(keys)}
         workers = {}
         for i, w in sorted(worker_copies.items()):
@@ -534,7 +573,7 @@ class ParameterServer:
             "shards": [{"span": list(span), "version": v, "pid": pid}
                        for span, v, pid in zip(self.shard_spans, self.shard_versions, self.shard_pids)],
             "perturbation": self._perturbation_status(counters["episodes"]),
-            "tests": last_test,
+            "tests": last_test, "large_test": last_large,
             "checkpoint": dict(self.last_checkpoint), "restored_from": self.restored_from,
             "started": self.started,
         }
@@ -569,6 +608,7 @@ class ParameterServer:
             self._outbox.put(None)
             self._writer.join(timeout=60)
         self.log.close()
+        self.test_runs.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
         if self.syncer is not None:

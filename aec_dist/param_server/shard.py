@@ -22,8 +22,9 @@ from __future__ import annotations
 import numpy as np
 import ray
 
+from aec_dist.config import Config
 from aec_dist.learner.networks import AECNet
-from aec_dist.learner.update import Adam
+from aec_dist.learner.update import Adam, Polyak, lr_factor
 
 
 def network_parts(net: AECNet) -> list[tuple[str, int]]:
@@ -66,23 +67,27 @@ def shard_spans(n_shards: int, net: AECNet | None = None) -> list[tuple[int, int
 
 
 class WeightShard:
-    """One span of the weights and its Adam state: applies slices in the order it is told."""
+    """One span of the weights, its Adam state and its averaged weights (--ema-decay):
+    applies slices in the order it is told."""
 
     def __init__(self, span: tuple[int, int], weights: np.ndarray, adam_state: dict, sizes: list[int],
-                 n_ae_params: int, ae_lr: float, critic_lr: float, version: int, wire: str):
+                 n_ae_params: int, config: Config, version: int, averaged: np.ndarray | None = None):
         """sizes, n_ae_params: the whole vector's parameter tensors and autoencoder count (AECNet's)."""
         import torch
 
         torch.set_num_threads(1)  # as the server's Adam: the kernel's blocks, and so its rounding, are the same
         self.lo, self.hi = span
+        self.config = config
         self.flat = np.array(weights[self.lo:self.hi], dtype=np.float32)  # its own copy
         ends = np.cumsum([0, *sizes])
         sizes = [int(b - a) for a, b in zip(ends[:-1], ends[1:]) if self.lo <= a and b <= self.hi]
         ae_in_span = min(max(n_ae_params - self.lo, 0), self.hi - self.lo)
-        self.adam = Adam(sizes, ae_in_span, ae_lr, critic_lr)  # per tensor, as the whole vector's
+        self.adam = Adam(sizes, ae_in_span, config.ae_lr, config.critic_lr)  # per tensor, as the whole vector's
         self.adam.load_state_dict({"step": adam_state["step"], "exp_avg": adam_state["exp_avg"][self.lo:self.hi],
                                    "exp_avg_sq": adam_state["exp_avg_sq"][self.lo:self.hi]})
-        self.version, self.wire = version, wire
+        self.average = (Polyak((weights if averaged is None else averaged)[self.lo:self.hi], config.ema_decay,
+                               updates=version) if config.ema_decay else None)
+        self.version, self.wire = version, config.wire
 
     def apply(self, version: int, slices: list) -> int:
         """Adam on this span's slice of an applied push (its ObjectRef, in a list so that
@@ -92,7 +97,10 @@ class WeightShard:
         gradient = decode_gradient(ray.get(slices[0]), self.wire, self.flat.shape)
         if gradient is None:  # the server checked the push; only a broken worker sends this
             raise ValueError(f"shard [{self.lo}, {self.hi}): the slice of version {version} is malformed")
-        self.adam.step(self.flat, gradient)
+        cfg = self.config
+        self.adam.step(self.flat, gradient, lr_factor(cfg.lr_schedule, cfg.lr_final, version, cfg.episodes))
+        if self.average is not None:
+            self.average.update(self.flat)
         self.version = version
         return version
 
@@ -105,13 +113,18 @@ class WeightShard:
         """(version, this span's weights): run after every apply the server sent before asking."""
         return self.version, self.flat
 
+    def averaged(self) -> tuple[int, np.ndarray]:
+        """(version, this span's averaged weights), as latest()."""
+        return self.version, (self.average.avg if self.average is not None else self.flat).copy()
+
     def state(self) -> dict:
         """For a checkpoint: run after every apply the server sent before asking."""
-        return {"version": self.version, "weights": self.flat.copy(), **self.adam.state_dict()}
+        return {"version": self.version, "weights": self.flat.copy(), **self.adam.state_dict(),
+                "averaged": self.average.avg.copy() if self.average is not None else None}
 
 
-def create_shards(spans: list[tuple[int, int]], net: AECNet, weights: np.ndarray, adam_state: dict, ae_lr: float,
-                  critic_lr: float, version: int, wire: str) -> list:
+def create_shards(spans: list[tuple[int, int]], net: AECNet, weights: np.ndarray, adam_state: dict, config: Config,
+                  version: int, averaged: np.ndarray | None = None) -> list:
     """The server's shards, spread over the cluster's nodes (no CPU reserved: applying a
     slice is a fraction of a millisecond of Adam and a fetch). Not restartable: the server
     restarts instead (see the module's docstring)."""
@@ -119,7 +132,7 @@ def create_shards(spans: list[tuple[int, int]], net: AECNet, weights: np.ndarray
     weights_ref = ray.put(weights)
     state_ref = ray.put(adam_state)
     return [actor_class.options(num_cpus=0, max_restarts=0, scheduling_strategy="SPREAD").remote(
-        span, weights_ref, state_ref, net.sizes, net.n_ae_params, ae_lr, critic_lr, version, wire)
+        span, weights_ref, state_ref, net.sizes, net.n_ae_params, config, version, averaged)
         for span in spans]
 
 
@@ -132,11 +145,14 @@ def fetch_weights(refs: list) -> np.ndarray:
     return np.concatenate([span for _, span in parts])
 
 
-def gather_state(states: list[dict]) -> tuple[np.ndarray, dict]:
-    """The shards' states (in span order) joined into the unsharded weights and Adam state."""
+def gather_state(states: list[dict]) -> tuple[np.ndarray, dict, np.ndarray | None]:
+    """The shards' states (in span order) joined into the unsharded weights, Adam state and
+    averaged weights (None without --ema-decay)."""
     import torch
 
     weights = np.concatenate([s["weights"] for s in states])
     adam = {"step": max(s["step"] for s in states), "exp_avg": torch.cat([s["exp_avg"] for s in states]),
             "exp_avg_sq": torch.cat([s["exp_avg_sq"] for s in states])}
-    return weights, adam
+    averaged = (np.concatenate([s["averaged"] for s in states]) if all(s["averaged"] is not None for s in states)
+                else None)
+    return weights, adam, averaged

@@ -25,8 +25,6 @@ from aec_dist.sim.retina import SIDE, magno_stack, parvo_of_magno, retina_frame
 from aec_dist.sim.scene import Scene
 from aec_dist.sim.stimuli import StimulusSet, make_texture
 
-VIEWS_PER_TEXTURE = 4
-"""Training episodes per loaded texture, each with the screen turned differently."""
 CONTROLLED_OPTIONS = {"stimulus", "distance", "pan_error", "tilt_error", "vergence_error"}
 
 
@@ -85,6 +83,8 @@ class BinocularHeadEnv(gym.Env):
         self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
         self._turns_left: list[int] = []
         self._crop_name = ""
+        self.textures_loaded = 0
+        """Training crops loaded so far (the episode's crop, with stimulus_name, for the logs)."""
         self._test_stimulus = -1  # the test stimulus on the screen, -1 for a training crop
         self.quarter_turns = 0
         self.iteration = 0
@@ -142,15 +142,25 @@ class BinocularHeadEnv(gym.Env):
         return observation(self._magno), self._info()
 
     def step(self, action):
+        self._apply(action)
+        previous, self._current = self._current, self._look_at(self.iteration + 1)
+        self._magno = magno_stack(previous, self._current)
+        truncated = self.iteration >= self.config.episode_length
+        return observation(self._magno), 0.0, False, truncated, self._info()
+
+    def move(self, action) -> None:
+        """Move the joints one iteration without rendering what the eyes then see: the
+        errors after it are known (errors()), the observation is not (an evaluation's last
+        iteration, whose frame no decision reads; a render is ~3.4 ms)."""
+        self._apply(action)
+        self._magno = self._current = self.images = None
+
+    def _apply(self, action) -> None:
         action = np.asarray(action)
         if action.shape != (len(JOINTS),) or not self.action_space.contains(action.astype(np.int64)):
             raise ValueError(f"action must be 3 indices in [0, {len(ACTIONS) - 1}], got {action!r}")
         self.head.apply(action)
         self.iteration += 1
-        previous, self._current = self._current, self._look_at(self.iteration + 1)
-        self._magno = magno_stack(previous, self._current)
-        truncated = self.iteration >= self.config.episode_length
-        return observation(self._magno), 0.0, False, truncated, self._info()
 
     # --- ground truth (never part of the observation) ---
     def errors(self) -> dict[str, float]:
@@ -199,14 +209,18 @@ class BinocularHeadEnv(gym.Env):
                 "screen_speed": self.screen_speed.tolist(), "iteration": self.iteration}
 
     def _next_view(self, rng: np.random.Generator) -> None:
-        """Training episodes: a new textured crop every VIEWS_PER_TEXTURE episodes, shown
+        """Training episodes: a new textured crop every episodes_per_texture episodes, shown
         turned by a different multiple of 90 degrees each time (a texture load costs ~20 ms,
-        five iterations' rendering; the turns also balance horizontal and vertical structure)."""
+        five iterations' rendering; the turns also balance horizontal and vertical structure:
+        the four turns in a random order, again after every four episodes of one crop)."""
         self._test_stimulus = -1
         if not self._turns_left:
             crop, self._crop_name = self.stimuli.random_crop(rng)
             self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
-            self._turns_left = list(rng.permutation(VIEWS_PER_TEXTURE))
+            self.textures_loaded += 1
+            n = self.config.episodes_per_texture
+            turns = [int(t) for _ in range(-(-n // 4)) for t in rng.permutation(4)]
+            self._turns_left = turns[:n]  # (popped from the end: for 4 the draws of earlier releases)
         self.quarter_turns = int(self._turns_left.pop())
         self.stimulus_name = f"{self._crop_name}@{90 * self.quarter_turns}deg"
 
@@ -214,8 +228,9 @@ class BinocularHeadEnv(gym.Env):
         self._turns_left = []  # the screen shows a test texture now: the next training episode loads anew
         self.quarter_turns = 0
         k = int(k)
-        if not 0 <= k < self.config.eval_stimuli:
-            raise ValueError(f"stimulus must be in [0, {self.config.eval_stimuli}), got {k}")
+        n = max(self.config.eval_stimuli, self.config.eval_large_stimuli)
+        if not 0 <= k < n:
+            raise ValueError(f"stimulus must be in [0, {n}), got {k}")
         if k not in self._test_textures:
             crop, name = self.stimuli.test_crop(k)
             texture = make_texture(crop, self.scene.footprint_px, self.config.texture_size)

@@ -17,7 +17,7 @@ class WatchStatusRequest(_message.Message):
     def __init__(self, interval_s: _Optional[float] = ...) -> None: ...
 
 class Status(_message.Message):
-    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id", "server_pid", "error", "workers_target", "writer_backlog", "push_backlog", "mode", "perturbation", "perturbation_since", "learner_device", "shard_versions")
+    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id", "server_pid", "error", "workers_target", "writer_backlog", "push_backlog", "mode", "perturbation", "perturbation_since", "learner_device", "shard_versions", "latest_large_test")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -68,6 +68,7 @@ class Status(_message.Message):
     PERTURBATION_SINCE_FIELD_NUMBER: _ClassVar[int]
     LEARNER_DEVICE_FIELD_NUMBER: _ClassVar[int]
     SHARD_VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    LATEST_LARGE_TEST_FIELD_NUMBER: _ClassVar[int]
     run_id: str
     state: str
     config: _containers.ScalarMap[str, str]
@@ -97,7 +98,8 @@ class Status(_message.Message):
     perturbation_since: int
     learner_device: str
     shard_versions: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ..., server_pid: _Optional[int] = ..., error: _Optional[str] = ..., workers_target: _Optional[int] = ..., writer_backlog: _Optional[int] = ..., push_backlog: _Optional[float] = ..., mode: _Optional[str] = ..., perturbation: _Optional[str] = ..., perturbation_since: _Optional[int] = ..., learner_device: _Optional[str] = ..., shard_versions: _Optional[_Iterable[int]] = ...) -> None: ...
+    latest_large_test: TestErrors
+    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ..., server_pid: _Optional[int] = ..., error: _Optional[str] = ..., workers_target: _Optional[int] = ..., writer_backlog: _Optional[int] = ..., push_backlog: _Optional[float] = ..., mode: _Optional[str] = ..., perturbation: _Optional[str] = ..., perturbation_since: _Optional[int] = ..., learner_device: _Optional[str] = ..., shard_versions: _Optional[_Iterable[int]] = ..., latest_large_test: _Optional[_Union[TestErrors, _Mapping]] = ...) -> None: ...
 
 class WorkerStatus(_message.Message):
     __slots__ = ("index", "state", "node_id", "pid", "episodes", "last_staleness", "last_heartbeat", "heartbeat_age_s", "restarts", "last_loss")
@@ -161,20 +163,58 @@ class StalenessBucket(_message.Message):
     def __init__(self, staleness: _Optional[int] = ..., count: _Optional[int] = ...) -> None: ...
 
 class TestErrors(_message.Message):
-    __slots__ = ("available", "pan", "tilt", "vergence", "episode", "version")
+    __slots__ = ("available", "pan", "tilt", "vergence", "episode", "version", "joints", "stimuli", "weights", "raw")
+    class JointsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: JointTest
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[JointTest, _Mapping]] = ...) -> None: ...
+    class RawEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: JointTest
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[JointTest, _Mapping]] = ...) -> None: ...
     AVAILABLE_FIELD_NUMBER: _ClassVar[int]
     PAN_FIELD_NUMBER: _ClassVar[int]
     TILT_FIELD_NUMBER: _ClassVar[int]
     VERGENCE_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
+    JOINTS_FIELD_NUMBER: _ClassVar[int]
+    STIMULI_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    RAW_FIELD_NUMBER: _ClassVar[int]
     available: bool
     pan: float
     tilt: float
     vergence: float
     episode: int
     version: int
-    def __init__(self, available: _Optional[bool] = ..., pan: _Optional[float] = ..., tilt: _Optional[float] = ..., vergence: _Optional[float] = ..., episode: _Optional[int] = ..., version: _Optional[int] = ...) -> None: ...
+    joints: _containers.MessageMap[str, JointTest]
+    stimuli: int
+    weights: str
+    raw: _containers.MessageMap[str, JointTest]
+    def __init__(self, available: _Optional[bool] = ..., pan: _Optional[float] = ..., tilt: _Optional[float] = ..., vergence: _Optional[float] = ..., episode: _Optional[int] = ..., version: _Optional[int] = ..., joints: _Optional[_Mapping[str, JointTest]] = ..., stimuli: _Optional[int] = ..., weights: _Optional[str] = ..., raw: _Optional[_Mapping[str, JointTest]] = ...) -> None: ...
+
+class JointTest(_message.Message):
+    __slots__ = ("mean", "mean_4start", "median", "within_1", "ci_lo", "ci_hi")
+    MEAN_FIELD_NUMBER: _ClassVar[int]
+    MEAN_4START_FIELD_NUMBER: _ClassVar[int]
+    MEDIAN_FIELD_NUMBER: _ClassVar[int]
+    WITHIN_1_FIELD_NUMBER: _ClassVar[int]
+    CI_LO_FIELD_NUMBER: _ClassVar[int]
+    CI_HI_FIELD_NUMBER: _ClassVar[int]
+    mean: float
+    mean_4start: float
+    median: float
+    within_1: float
+    ci_lo: float
+    ci_hi: float
+    def __init__(self, mean: _Optional[float] = ..., mean_4start: _Optional[float] = ..., median: _Optional[float] = ..., within_1: _Optional[float] = ..., ci_lo: _Optional[float] = ..., ci_hi: _Optional[float] = ...) -> None: ...
 
 class GetHistoryRequest(_message.Message):
     __slots__ = ("max_points",)

@@ -50,13 +50,50 @@ class Still(Oracle):
 
 
 def test_test_error_of_known_policies(env):
+    """The paper's test: 16 starts +-0.5 ... +-4 per joint and stimulus."""
+    assert evaluation.PAPER_STARTS == (-4.0, -3.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5,
+                                       0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
     oracle = evaluation.test_error(env, Oracle(env), n_stimuli=2)
     still = evaluation.test_error(env, Still(env), n_stimuli=2)
     for joint in ("pan", "tilt", "vergence"):
         assert oracle[joint] == pytest.approx(0.0, abs=1e-9)
-        assert still[joint] == pytest.approx(3.0)  # mean of |-4|, |-2|, |2|, |4|
-        assert still["by_start"][joint]["-4.0"] == pytest.approx(4.0)
+        assert oracle["stats"][joint]["within_1"] == 1.0
+        s = still["stats"][joint]
+        assert still[joint] == s["mean"] == pytest.approx(2.25)  # mean of |start| over the 16 starts
+        assert s["mean_4start"] == pytest.approx(3.0)  # mean of |-4|, |-2|, |2|, |4|
+        assert s["median"] == pytest.approx(2.25) and s["within_1"] == pytest.approx(2 / 16)  # only +-0.5
+        assert s["by_start"]["-4.0"] == pytest.approx(4.0) and s["by_stimulus"] == pytest.approx([2.25, 2.25])
+        assert s["ci_lo"] == pytest.approx(2.25) and s["ci_hi"] == pytest.approx(2.25)  # no spread over stimuli
+        assert np.array(still["final"][joint]).shape == (16, 2)
     json.dumps(oracle)
+
+
+def test_the_interval_is_a_bootstrap_over_stimuli():
+    rng = np.random.default_rng(5)
+    final = np.abs(rng.normal(size=(16, 100))) * rng.uniform(0.2, 2.0, size=100)  # stimuli differ in difficulty
+    s = evaluation.summarise(final, evaluation.PAPER_STARTS)
+    per_stimulus = final.mean(axis=0)
+    assert s["mean"] == pytest.approx(per_stimulus.mean())
+    assert s["ci_lo"] < s["mean"] < s["ci_hi"]
+    se = per_stimulus.std(ddof=1) / np.sqrt(100)  # the normal approximation it should be close to
+    assert s["sd_of_mean"] == pytest.approx(se, rel=0.15)
+    assert s["ci_hi"] - s["ci_lo"] == pytest.approx(2 * 1.645 * se, rel=0.2)
+    assert evaluation.summarise(final, evaluation.PAPER_STARTS) == s  # seeded: the same errors, the same interval
+    four = [i for i, v in enumerate(evaluation.PAPER_STARTS) if v in (-4, -2, 2, 4)]
+    assert s["mean_4start"] == pytest.approx(final[four].mean())
+    assert s["within_1"] == pytest.approx((final < 1).mean()) and s["median"] == pytest.approx(np.median(final))
+
+
+def test_a_tests_record_names_every_statistic():
+    stats = {j: {"mean": 1.0, "mean_4start": 2.0, "median": 0.5, "within_1": 0.6, "ci_lo": 0.8, "ci_hi": 1.2,
+                 "by_start": {}, "by_stimulus": []} for j in ("pan", "tilt", "vergence")}
+    periodic = evaluation.test_record({"stats": stats, "large": False})
+    assert periodic["errors/test_tilt"] == 1.0 and periodic["errors/test_tilt_4start"] == 2.0
+    assert periodic["errors/test_pan_ci_lo"] == 0.8 and periodic["errors/test_vergence_within1"] == 0.6
+    assert len(periodic) == 18
+    large = evaluation.test_record({"stats": stats, "large": True, "raw": {"stats": stats}})
+    assert large["errors/large_test_pan_median"] == 0.5 and large["errors/large_test_raw_pan_ci_hi"] == 1.2
+    assert not any(k.startswith("errors/test_") for k in large) and len(large) == 36
 
 
 def test_sets_are_json_and_shaped(env):
@@ -87,7 +124,7 @@ def sequential_test_error(env, agent, n_stimuli):
     final = {j: [] for j in ("pan", "tilt", "vergence")}
     for k in range(n_stimuli):
         for joint in final:
-            for start in evaluation.TEST_STARTS:
+            for start in evaluation.SPEC_STARTS:
                 env.reset(options={"stimulus": k, "distance": 2.0, f"{joint}_error": start})
                 for _ in range(10):
                     env.step(agent.look(env.magno()).q.argmax(axis=1))
@@ -97,9 +134,10 @@ def sequential_test_error(env, agent, n_stimuli):
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_lockstep_evaluation_equals_one_episode_at_a_time(env, seed):
-    """Same weights, same test error to 1e-6, with the evaluation's batched looks."""
+    """Same weights, same test error to 1e-6, with the evaluation's batched looks (and its
+    last iteration moved without a render). On 4 of the starts: the same code for any."""
     agent = Agent(init_weights(seed)[0])
-    batched = evaluation.test_error(env, agent, n_stimuli=2)
+    batched = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS)
     sequential = sequential_test_error(env, agent, n_stimuli=2)
     for joint, value in sequential.items():
         assert batched[joint] == pytest.approx(value, abs=1e-6)

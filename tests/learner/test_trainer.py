@@ -6,7 +6,7 @@ from aec_dist.config import Config
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl, run_logger
 
-TINY = dict(batch_size=20, buffer_size=100, eval_stimuli=1, eval_every=2, torch_threads=1)
+TINY = dict(batch_size=20, buffer_size=100, eval_stimuli=1, eval_large_stimuli=1, eval_every=2, torch_threads=1)
 
 
 def test_same_seed_same_weights():

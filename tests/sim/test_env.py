@@ -100,7 +100,7 @@ def test_controlled_errors(env):
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"stimulus": 0, "vergance_error": 1})
     with pytest.raises(ValueError, match="stimulus must be in"):
-        env.reset(options={"stimulus": 20})
+        env.reset(options={"stimulus": 100})  # the large test's 100 (Config().eval_large_stimuli)
     with pytest.raises(ValueError, match="action must be"):
         env.step(np.array([9, 0, 0]))
 
