@@ -2,8 +2,12 @@
 
 A patch-wise autoencoder is a conv 8x8 stride 4 followed by 1x1 convs: the same small
 fully-connected network applied to each 8x8 patch of a 7x7 grid. It is written here as
-exactly that, matrix products on the patch matrix (one GEMM per layer for the whole
+exactly that, Linear layers on the patch matrix (one GEMM per layer for the whole
 batch), which is the same function as the convs (tested) and faster on a CPU.
+
+This file is the one definition of the networks: `update.py` trains whatever they are
+by autograd on their forward, and its hand-written fused kernel only where
+`update.supports_fused` recognises the SPEC autoencoder's modules (docs/custom_networks.md).
 
 All parameters live in one flat float32 vector in a fixed order (autoencoders first,
 then critics), so weights and gradients move between processes as one array.
@@ -12,6 +16,7 @@ then critics), so weights and gradients move between processes as one array.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +37,8 @@ N_ACTIONS = 9
 
 
 class PatchAutoencoder(nn.Module):
-    """Encoder: 8x8xC -> hidden -> code (LeakyReLU); decoder: code -> 8x8xC (linear)."""
+    """Encoder: 8x8xC -> hidden -> code (LeakyReLU); decoder: code -> 8x8xC (linear).
+    The activation is a module, so the fused kernel can see which one it is."""
 
     def __init__(self, channels: int, hidden: int, code: int):
         super().__init__()
@@ -40,11 +46,18 @@ class PatchAutoencoder(nn.Module):
         self.enc1 = nn.Linear(k, hidden)  # = conv hidden filters 8x8 stride 4
         self.enc2 = nn.Linear(hidden, code)  # = conv code filters 1x1
         self.dec = nn.Linear(code, k)  # = conv 8*8*C filters 1x1, linear
+        self.act = nn.LeakyReLU(SLOPE)
 
     def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """p: (..., C*64) patches -> (code, reconstruction)."""
-        code = F.leaky_relu(self.enc2(F.leaky_relu(self.enc1(p), SLOPE)), SLOPE)
+        """p: (..., C*64) patches in [-1, 1] units (pixel / 127.5 - 1) -> (code (..., code),
+        reconstruction (..., C*64) in the same units)."""
+        code = self.act(self.enc2(self.act(self.enc1(p))))
         return code, self.dec(code)
+
+
+def spec_autoencoder(pathway: str) -> PatchAutoencoder:
+    """SPEC §6's autoencoder of a pathway (either scale)."""
+    return PatchAutoencoder(CHANNELS[pathway], HIDDEN[pathway], CODE[pathway])
 
 
 class Critic(nn.Module):
@@ -67,12 +80,15 @@ class Critic(nn.Module):
 
 
 class AECNet(nn.Module):
-    """Autoencoders `ae[pathway_scale]` and critics `critic[joint]`."""
+    """Autoencoders `ae[pathway_scale]` and critics `critic[joint]`.
 
-    def __init__(self):
+    autoencoder: builds one scale's autoencoder of a pathway: a module whose forward maps
+    (..., C*64) patches in [-1, 1] units to (codes (..., CODE[pathway]), reconstruction),
+    as PatchAutoencoder.forward does (the critics read CODE[pathway] features)."""
+
+    def __init__(self, autoencoder: Callable[[str], nn.Module] = spec_autoencoder):
         super().__init__()
-        self.ae = nn.ModuleDict({f"{p}_{s}": PatchAutoencoder(CHANNELS[p], HIDDEN[p], CODE[p])
-                                 for p in PATHWAYS for s in SCALES})
+        self.ae = nn.ModuleDict({f"{p}_{s}": autoencoder(p) for p in PATHWAYS for s in SCALES})
         self.critic = nn.ModuleDict({j: Critic(CODE[CRITIC_PATHWAY[j]], CRITIC_FILTERS[j])
                                      for j in ("pan", "tilt", "vergence")})
         self.layout = [(name, tuple(p.shape)) for name, p in self.named_parameters()]

@@ -59,7 +59,7 @@ class Trainer:
         t1 = time.perf_counter()
         batch = self.buffer.sample(self.rng, cfg.batch_size)
         grad, metrics = compute_gradients(self.net, batch, cfg.precision, huber_delta=cfg.huber_delta,
-                                          critic_clip=cfg.critic_clip)
+                                          critic_clip=cfg.critic_clip, impl=cfg.update_impl)
         self.adam.step(self.flat, grad, lr_factor(cfg.lr_schedule, cfg.lr_final, self.version + 1, cfg.episodes))
         if self.average is not None:
             self.average.update(self.flat)

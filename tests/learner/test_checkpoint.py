@@ -84,3 +84,17 @@ def test_mismatches_are_refused(tmp_path, ckpt):
     bad = Checkpoint(**{**ckpt.__dict__, "weights": np.full_like(ckpt.weights, np.nan)})
     with pytest.raises(CheckpointError, match="non-finite"):
         checkpoint.load(checkpoint.save(bad, tmp_path / "nan.pt"))
+
+
+def test_the_averaged_weights_round_trip_and_are_checked(tmp_path, ckpt):
+    assert checkpoint.load(checkpoint.save(ckpt, tmp_path / "plain.pt")).averaged is None  # none kept: none back
+    averaged = (ckpt.weights * 0.5).astype(np.float32)
+    path = checkpoint.save(Checkpoint(**{**ckpt.__dict__, "averaged": averaged}), tmp_path / "checkpoint.pt")
+    back = checkpoint.load(path)
+    np.testing.assert_array_equal(back.averaged, averaged)
+    np.testing.assert_array_equal(back.weights, ckpt.weights)
+    payload = torch.load(path, weights_only=True)
+    payload["averaged"][5] += 1.0
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="averaged weights"):
+        checkpoint.load(path)

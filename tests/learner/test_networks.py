@@ -1,11 +1,12 @@
 """SPEC §6 shapes and parameter counts; the GEMM autoencoder is the conv one."""
 
 import numpy as np
+import pytest
 import torch
+import torch.nn.functional as F
 
-from aec_dist.learner.networks import AECNet, init_weights
+from aec_dist.learner.networks import SLOPE, AECNet, init_weights
 from aec_dist.learner.update import autoencode
-from tests.learner.reference import conv_autoencoder_loss
 
 
 def count(module) -> int:
@@ -27,14 +28,22 @@ def test_parameter_counts_match_spec():
         "ae." + n for n, _ in net.ae.named_parameters()]
 
 
-def test_patch_autoencoder_equals_conv_formulation():
+@pytest.mark.parametrize("impl", ["fused", "autograd"])
+def test_patch_autoencoder_equals_conv_formulation(impl):
+    """SPEC §6 as written, convs on the images: conv 8x8 stride 4, 1x1 convs, and the MSE
+    against every 8x8 patch (F.unfold, the same (C, 8, 8) order)."""
     net, _ = init_weights(0)
     magno = torch.randint(0, 256, (3, 2, 12, 32, 32), dtype=torch.uint8)
-    codes, losses = autoencode(net, magno)
+    codes, losses = autoencode(net, magno, impl)
     x = magno.float() / 127.5 - 1
     for pathway, channels in (("parvo", slice(6, 12)), ("magno", slice(0, 12))):
         for s, scale in enumerate(("fine", "coarse")):
-            ref_code, ref_loss = conv_autoencoder_loss(net.ae[f"{pathway}_{scale}"], x[:, s, channels])
+            ae, images = net.ae[f"{pathway}_{scale}"], x[:, s, channels]
+            w1 = ae.enc1.weight.reshape(-1, images.shape[1], 8, 8)
+            hidden = F.leaky_relu(F.conv2d(images, w1, ae.enc1.bias, stride=4), SLOPE)
+            ref_code = F.leaky_relu(F.conv2d(hidden, ae.enc2.weight[:, :, None, None], ae.enc2.bias), SLOPE)
+            recon = F.conv2d(ref_code, ae.dec.weight[:, :, None, None], ae.dec.bias)  # (B, C*64, 7, 7)
+            ref_loss = F.mse_loss(recon.flatten(2), F.unfold(images, 8, stride=4))
             assert codes[pathway][s].shape == (3, 49, ref_code.shape[1])
             got = codes[pathway][s].reshape(3, 7, 7, -1).permute(0, 3, 1, 2)
             torch.testing.assert_close(got, ref_code, rtol=1e-4, atol=1e-5)

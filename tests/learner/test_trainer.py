@@ -38,3 +38,21 @@ def test_run_logs_losses_errors_and_speed(tmp_path):
     assert [r["step"] for r in tests] == [0, 2, 4]  # before training, every 2 episodes, at the end
     assert all(r["perf/update_s"] > 0 for r in train)
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tensorboard").iterdir())
+
+
+def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tmp_path):
+    logger = run_logger(tmp_path, tensorboard=False)
+    trainer = Trainer(Config(seed=2, ema_decay=0.9, **TINY), logger)
+    try:
+        trainer.run(episodes=4, progress=False)
+        ckpt = trainer.checkpoint()
+    finally:
+        trainer.close()
+        logger.close()
+    records = list(read_jsonl(tmp_path / "metrics.jsonl"))
+    periodic = [r for r in records if "errors/test_pan" in r]
+    large = [r for r in records if "errors/large_test_pan" in r]
+    assert [r["step"] for r in periodic] == [0, 2, 4] and [r["step"] for r in large] == [4]
+    assert all("errors/test_raw_pan_ci_hi" in r for r in periodic) and "errors/large_test_raw_tilt" in large[0]
+    assert ckpt.averaged is not None and not np.array_equal(ckpt.averaged, ckpt.weights)
+    assert trainer.last_test["weights"] == "averaged" and trainer.last_test["large"]
