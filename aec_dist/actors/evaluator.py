@@ -18,9 +18,12 @@ from aec_dist.config import Config
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
 from aec_dist.learner.networks import AECNet
-from aec_dist.param_server.shard import fetch_weights
+from aec_dist.param_server.wire import FETCH_LOST, fetch_weights
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
+
+FETCH_RETRIES = 30
+FETCH_RETRY_S = 2.0
 
 
 class Evaluator:
@@ -39,7 +42,7 @@ class Evaluator:
         ones are tested beside them."""
         start = time.perf_counter()
         cfg = self.config
-        episode = ray.get(self.server.status.remote())["counters"]["episodes"]
+        episode = ray.get(self.server.status.remote()).episodes
         perturbation = self.schedule.index_at(episode)  # the head as the workers have it now
         self.env.set_perturbation(self.schedule.state(perturbation))
         weights = [("averaged", self.server.averaged_weights)] if cfg.ema_decay else []
@@ -48,8 +51,15 @@ class Evaluator:
         n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
         results = {}
         for kind, source in weights:  # the raw weights after the averaged: their frames are mostly cached
-            tag, ref = ray.get(source.remote())
-            self.net.set_flat(fetch_weights(ref))
+            for _ in range(FETCH_RETRIES):
+                tag, ref = ray.get(source.remote())
+                try:
+                    self.net.set_flat(fetch_weights(ref))
+                    break
+                except FETCH_LOST:  # their owner died (a shard; the server with its node): the restarted
+                    time.sleep(FETCH_RETRY_S)  # server publishes anew
+            else:
+                raise RuntimeError(f"the {kind} weights could not be fetched {FETCH_RETRIES} times in a row")
             results[kind] = test_error(self.env, self.agent, n_stimuli=n, distance=cfg.eval_distance)
             results[kind]["version"] = tag.version
         kind, *_ = results
@@ -61,13 +71,17 @@ class Evaluator:
         return result
 
 
+class LargeEvaluator(Evaluator):
+    """The large tests' evaluator: the same, in a process named for it (ray::LargeEvaluator)."""
+
+
 def create(config: Config, server_name: str, run_id: str, node_id: str, kind: str = "periodic"):
     """On the launcher's node, hard-pinned for the parameter server's reason (see there).
     kind "periodic" (the curve's tests) or "large" (the large ones: an actor of their own,
     so a long large test never delays the curve's)."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    actor_class = ray.remote(Evaluator)
+    actor_class = ray.remote(Evaluator if kind == "periodic" else LargeEvaluator)
     return actor_class.options(
         name=f"aec-evaluator-{run_id}" if kind == "periodic" else f"aec-{kind}-evaluator-{run_id}", num_cpus=0,
         max_restarts=-1, max_task_retries=-1,

@@ -33,8 +33,8 @@ from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.networks import AECNet
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
-from aec_dist.param_server.server import encode_gradient
-from aec_dist.param_server.shard import fetch_weights, shard_spans
+from aec_dist.param_server.shard import shard_spans
+from aec_dist.param_server.wire import WeightsClient, encode_gradient
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
 
@@ -59,7 +59,7 @@ class SimulatorWorker:
         self._perturb(hello["perturbation"])  # the state the run is in now (a restart, a resize)
         self.restarts = hello["restarts"]
         self.rng = worker_rng(config.seed, index, self.restarts)
-        self.tag: WeightsTag | None = None
+        self.weights = WeightsClient(self.net)
         self._adopt(*ray.get(self.server.latest.remote()))
 
     def _perturb(self, index: int) -> None:
@@ -71,16 +71,10 @@ class SimulatorWorker:
                                            self.restarts)
 
     def _adopt(self, tag: WeightsTag, ref: list) -> None:
-        """Load `tag`'s weights if they are newer than those held (or from a restarted server)."""
-        restarted = self.tag is not None and tag.incarnation != self.tag.incarnation
-        if self.tag is None or restarted or tag.version > self.tag.version:
-            try:
-                self.net.set_flat(fetch_weights(ref))
-            except ray.exceptions.ObjectLostError:  # its owner, the server, died (e.g. with its node):
-                return  # keep these weights; the restarted server's come with the next reply
-            self.tag = tag
-        if restarted:  # the new server knows nothing of this worker: introduce it (and its restart
-            # count), send the buffer
+        """Load `tag`'s weights if they are newer than those held (or from a restarted server;
+        if their owner died, the server or a shard, these are kept until the next reply)."""
+        if self.weights.update(tag, ref) == "restarted":
+            # the new server knows nothing of this worker: introduce it (and its restart count), send the buffer
             self._register()
             restored = self.server.restore_mirror.remote(self.index, **self.buffer.contents())
             if self.learner_mode:  # the learner gathers this worker's next batch from it: wait
@@ -116,7 +110,7 @@ class SimulatorWorker:
                 fetch_start = time.perf_counter()
                 self._adopt(*ray.get(self.server.latest.remote()))
                 fetch_s = time.perf_counter() - fetch_start
-            base = self.tag
+            base = self.weights.tag
             t0 = time.perf_counter()
             seed = int(self.rng.integers(2**31)) if played == 0 else None  # then the env's own stream
             episode = play_episode(self.env, self.agent, self.rng, epsilon=cfg.epsilon, reward_kind=cfg.reward,
@@ -128,7 +122,7 @@ class SimulatorWorker:
             else:
                 grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size),
                                                   cfg.precision, huber_delta=cfg.huber_delta,
-                                                  critic_clip=cfg.critic_clip)
+                                                  critic_clip=cfg.critic_clip, impl=cfg.update_impl)
                 encoded, drawn, sharded = encode_gradient(grad, cfg.wire), None, {}
                 if self.spans:  # each shard fetches its slice from this process's object store
                     sharded = {"gradient_refs": [ray.put(encoded[lo:hi]) for lo, hi in self.spans],

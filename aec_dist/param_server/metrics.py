@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from ray.util import metrics
 
+from aec_dist.interfaces import PushRecord
 from aec_dist.sim.head import JOINTS
 
 STALENESS_BOUNDARIES = [0.5, 1.5, 2.5, 3.5, 4.5, 8.5, 16.5, 32.5]
@@ -35,7 +36,7 @@ class RunMetrics:
                                         tag_keys=run + ("joint",))
         self.test_interval = metrics.Gauge("aec_test_error_interval", "Bounds of the test error's 90 % bootstrap "
                                            "interval over stimuli", tag_keys=run + ("joint", "bound"))
-        self.test_within_1 = metrics.Gauge("aec_test_within_1", "Fraction of test runs ending within 1",
+        self.test_within_1 = metrics.Gauge("aec_test_within_one", "Fraction of test runs ending within 1 (px, px/iteration)",
                                            tag_keys=run + ("joint",))
         self.rate = metrics.Gauge("aec_throughput", "Per second over the last 30 s", tag_keys=run + ("kind",))
         self.workers = metrics.Gauge("aec_workers", "Workers the run has (changed by a resize)", tag_keys=run)
@@ -43,26 +44,25 @@ class RunMetrics:
         self.perturbation = metrics.Gauge("aec_perturbation", "Index of the --perturb change in force (-1: none)",
                                           tag_keys=run)
 
-    def on_push(self, worker: int, reason: str, staleness: int, version: int, summary: dict,
-                rates: dict[str, float], workers: int, bound: int, perturbation: int = -1) -> None:
-        self.workers.set(workers, tags=self.tags)
-        self.perturbation.set(perturbation, tags=self.tags)
-        self.bound.set(bound, tags=self.tags)
-        if reason != "applied":
-            self.dropped.inc(1, tags={**self.tags, "reason": reason})
+    def on_push(self, push: PushRecord) -> None:
+        self.workers.set(push.workers, tags=self.tags)
+        self.perturbation.set(push.perturbation, tags=self.tags)
+        self.bound.set(push.bound, tags=self.tags)
+        if not push.applied:
+            self.dropped.inc(1, tags={**self.tags, "reason": str(push.reason)})
             return
-        w = str(worker)
+        w = str(push.worker)
         self.episodes.inc(1, tags={**self.tags, "worker": w})
         self.applied.inc(1, tags=self.tags)
-        self.staleness.observe(staleness, tags=self.tags)
-        self.version.set(version, tags=self.tags)
-        for key, value in summary.items():
+        self.staleness.observe(push.staleness, tags=self.tags)
+        self.version.set(push.version, tags=self.tags)
+        for key, value in push.summary.items():
             if key.startswith("losses/ae_") or key.startswith("losses/critic_"):
                 self.loss.set(value, tags={**self.tags, "loss": key[len("losses/"):]})
         for j in JOINTS:
-            if f"errors/train_{j}" in summary:
-                self.train_error.set(summary[f"errors/train_{j}"], tags={**self.tags, "joint": j, "worker": w})
-        for kind, value in rates.items():
+            if f"errors/train_{j}" in push.summary:
+                self.train_error.set(push.summary[f"errors/train_{j}"], tags={**self.tags, "joint": j, "worker": w})
+        for kind, value in push.rates.items():
             self.rate.set(value, tags={**self.tags, "kind": kind})
         # Set again with every push: Ray's exporter drops a gauge series not recorded within
         # its export window, and evaluations come minutes apart (the test error vanished

@@ -25,6 +25,7 @@ import ray
 from aec_dist.config import Config
 from aec_dist.learner.networks import AECNet
 from aec_dist.learner.update import Adam, Polyak, lr_factor
+from aec_dist.param_server.wire import decode_gradient
 
 
 def network_parts(net: AECNet) -> list[tuple[str, int]]:
@@ -92,8 +93,6 @@ class WeightShard:
     def apply(self, version: int, slices: list) -> int:
         """Adam on this span's slice of an applied push (its ObjectRef, in a list so that
         the fetch happens here); returns the version now held."""
-        from aec_dist.param_server.server import decode_gradient
-
         gradient = decode_gradient(ray.get(slices[0]), self.wire, self.flat.shape)
         if gradient is None:  # the server checked the push; only a broken worker sends this
             raise ValueError(f"shard [{self.lo}, {self.hi}): the slice of version {version} is malformed")
@@ -134,15 +133,6 @@ def create_shards(spans: list[tuple[int, int]], net: AECNet, weights: np.ndarray
     return [actor_class.options(num_cpus=0, max_restarts=0, scheduling_strategy="SPREAD").remote(
         span, weights_ref, state_ref, net.sizes, net.n_ae_params, config, version, averaged)
         for span in spans]
-
-
-def fetch_weights(refs: list) -> np.ndarray:
-    """The flat weights behind a `latest()` reply: one Weights object (one server), or
-    each shard's (version, span) in order, joined."""
-    parts = ray.get(refs)
-    if len(parts) == 1 and not isinstance(parts[0], tuple):
-        return parts[0].flat
-    return np.concatenate([span for _, span in parts])
 
 
 def gather_state(states: list[dict]) -> tuple[np.ndarray, dict, np.ndarray | None]:

@@ -11,7 +11,11 @@ from aec_dist.config import Config
 from aec_dist.interfaces import Push, WeightsTag
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet
+from aec_dist.logs import read_jsonl
 from aec_dist.param_server import server as ps
+from tests.ray_helpers import wait_for
+
+pytestmark = pytest.mark.ray
 
 
 @pytest.fixture()
@@ -55,11 +59,11 @@ def test_apply_stale_nonfinite_and_restart(server):
     reply = push(actor, reply.latest, np.zeros(10, np.float32))
     assert reply.reason == "malformed"
     status = ray.get(actor.status.remote())
-    c = status["counters"]
-    assert (c["updates_applied"], c["dropped_stale"], c["dropped_nonfinite"], c["dropped_restart"],
-            c["dropped_malformed"]) == (3, 1, 1, 1, 1)
-    assert status["staleness"]["histogram"] == {0: 1, 1: 1, 2: 1}
-    assert status["workers"][0]["episodes"] == 3 and status["latest"]["losses/x"] == 1.0
+    d = status.updates_dropped
+    assert (status.updates_applied, d["stale"], d["nonfinite"], d["restart"], d["malformed"]) == (3, 1, 1, 1, 1)
+    assert status.counters["dropped_stale"] == 1  # as checkpoints keep them
+    assert status.staleness.histogram == {0: 1, 1: 1, 2: 1}
+    assert status.workers[0].episodes == 3 and status.latest["losses/x"] == 1.0
 
 
 def test_weights_are_published_once_per_version(server):
@@ -82,7 +86,7 @@ def test_versions_faster_than_a_put_are_published_at_intervals(local_ray, tmp_pa
         assert (t1.version, r1[0]) == (0, r0[0])
         reply = push(actor, t1)  # its staleness is counted against the server's version (2)
         assert reply.applied and reply.latest.version == 3
-        assert ray.get(actor.status.remote())["staleness"]["histogram"] == {0: 1, 1: 1, 2: 1}
+        assert ray.get(actor.status.remote()).staleness.histogram == {0: 1, 1: 1, 2: 1}
         time.sleep(3.1)
         t2, r2 = ray.get(actor.latest.remote())
         assert t2.version == 3 and ray.get(r2[0]).version == 3
@@ -99,8 +103,7 @@ def test_status_does_not_queue_behind_updates(server):
     status = ray.get(actor.status.remote())
     latency = time.perf_counter() - start
     ray.get(pending)
-    done = status["counters"]["updates_applied"] + sum(
-        v for k, v in status["counters"].items() if k.startswith("dropped_"))
+    done = status.updates_applied + sum(status.updates_dropped.values())
     assert done < 200 and latency < 0.5, (done, latency)
 
 
@@ -131,8 +134,8 @@ def test_the_perturbation_schedule_follows_the_servers_episode_count(local_ray, 
         assert push(actor, tag).perturbation == -1
         reply = push(actor, reply_tag := WeightsTag(tag.incarnation, 1))
         assert reply.applied and reply.perturbation == 0 and reply_tag.version == 1
-        s = ray.get(actor.status.remote())["perturbation"]
-        assert s == {"index": 0, "text": "vergence_gain=1.5,right_blur=1", "since": 2}
+        s = ray.get(actor.status.remote())
+        assert (s.perturbation_index, s.perturbation, s.perturbation_since) == (0, "vergence_gain=1.5,right_blur=1", 2)
         # a worker (re)starting now applies the state the run is in, from the server's count
         restarted = SimulatorWorker(config, 1, ps.actor_name("perturbed"))
         assert restarted.env.perturbation == Perturbation(vergence_gain=1.5, right_blur=1.0)
@@ -141,3 +144,38 @@ def test_the_perturbation_schedule_follows_the_servers_episode_count(local_ray, 
         assert [(r["step"], r["perturbation/text"]) for r in marks] == [(2, "vergence_gain=1.5,right_blur=1")]
     finally:
         ray.kill(actor, no_restart=True)
+
+
+def test_a_checkpoint_is_never_ahead_of_the_log(local_ray, tmp_path):
+    """The writer is held back (a slow disk) while the updates go on: the checkpoint due at
+    version 5 holds version 5's state, saved once the log holds step 5, not the live state of
+    when the writer reached it (which a SIGKILL would leave ahead of the log)."""
+    import threading
+
+    config = Config(run_dir=str(tmp_path / "run"), buffer_size=100, batch_size=10, tensorboard=False,
+                    checkpoint_every=5)
+    server = ps.ParameterServer(config, "slowdisk")  # in this process: its writer thread is reachable
+    release = {3: threading.Event(), 6: threading.Event()}
+    write = server.recorder.log.write
+
+    def slow_write(values, step):
+        for after, gate in release.items():
+            if step > after:
+                gate.wait(60)
+        write(values, step)
+
+    server.recorder.log.write = slow_write
+    try:
+        tag, _ = server.latest()
+        for _ in range(8):
+            assert server.push(Push(worker=0, base=tag, gradient=np.full(N, 1e-4, np.float32), **EMPTY)).applied
+        assert server.version == 8 and not (tmp_path / "run" / "checkpoint.pt").exists()
+        release[3].set()  # the log can take steps 4..6: version 5's checkpoint follows step 5
+        wait_for(lambda: (tmp_path / "run" / "checkpoint.pt").exists(), 30, what="the checkpoint")
+        ckpt = checkpoint.load(tmp_path / "run")
+        assert ckpt.version == 5 and ckpt.counters["episodes"] == 5  # not the live 8
+        logged = [r["step"] for r in read_jsonl(tmp_path / "run" / "metrics.jsonl")]
+        assert max(logged) >= ckpt.counters["episodes"]
+    finally:
+        release[6].set()
+        server.close()

@@ -12,7 +12,10 @@ from aec_dist.interfaces import Push
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet
 from aec_dist.param_server import server as ps
-from aec_dist.param_server.shard import fetch_weights, network_parts, shard_spans
+from aec_dist.param_server.shard import network_parts, shard_spans
+from aec_dist.param_server.wire import fetch_weights
+
+pytestmark = pytest.mark.ray
 
 N = AECNet().n_params
 EMPTY = dict(magno=np.zeros((1, 2, 12, 32, 32), np.uint8), actions=np.zeros((1, 3), np.int64),
@@ -74,8 +77,8 @@ def test_a_sharded_server_gives_the_same_weights_as_one_server(local_ray, tmp_pa
     weights = fetch_weights(ref3)
     assert not np.array_equal(weights, start) and np.array_equal(weights, fetch_weights(ref1))  # bit for bit
     status = ray.get(three.status.remote())
-    assert [s["span"] for s in status["shards"]] == [list(s) for s in shard_spans(3)]
-    assert [s["version"] for s in status["shards"]] == [11, 11, 11] and ray.get(one.status.remote())["shards"] == []
+    assert [s["span"] for s in status.shards] == [list(s) for s in shard_spans(3)]
+    assert status.shard_versions == [11, 11, 11] and ray.get(one.status.remote()).shards == []
     # a checkpoint joins the shards' weights and Adam state: the same file as one server's
     ray.get([one.save_checkpoint.remote(), three.save_checkpoint.remote()])
     a, b = checkpoint.load(tmp_path / "one"), checkpoint.load(tmp_path / "three")
@@ -111,15 +114,15 @@ def test_a_killed_shard_restarts_the_server_from_its_checkpoint(local_ray, tmp_p
     before = ray.get(actor.status.remote())
     for _ in range(2):
         ray.get(_push(actor, tag, rng.standard_normal(N).astype(np.float32) * 1e-3, 3))
-    os.kill(before["shards"][1]["pid"], signal.SIGKILL)
+    os.kill(before.shards[1]["pid"], signal.SIGKILL)
     # the next pushes meet the dead shard: the server ends and comes back (their retry says "restart")
     wait_for(lambda: ray.get(_push(actor, tag, np.zeros(N, np.float32), 3)).reason == "restart", 120,
              what="the server to restart")
     after = ray.get(actor.status.remote())
-    assert after["incarnation"] != before["incarnation"] and after["counters"]["restarts"] == 1
-    assert after["version"] == 3 and after["restored_from"].endswith("checkpoint.pt")
-    assert [s["version"] for s in after["shards"]] == [3, 3, 3]
-    assert not {s["pid"] for s in after["shards"]} & {s["pid"] for s in before["shards"]}  # new shards
+    assert after.server_incarnation != before.server_incarnation and after.server_restarts == 1
+    assert after.weight_version == 3 and after.restored_from.endswith("checkpoint.pt")
+    assert after.shard_versions == [3, 3, 3]
+    assert not {s["pid"] for s in after.shards} & {s["pid"] for s in before.shards}  # new shards
     new_tag, ref = ray.get(actor.latest.remote())
     np.testing.assert_array_equal(fetch_weights(ref), checkpoint.load(tmp_path / "killed").weights)
     assert ray.get(_push(actor, new_tag, np.full(N, 1e-3, np.float32), 3)).applied

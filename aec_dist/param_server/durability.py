@@ -1,0 +1,71 @@
+"""What outlives the parameter server: its checkpoints (each a snapshot the push thread took,
+saved once the log holds its step; never going back a version) and their copy at --storage
+(the checkpoint as it is written, the logs every storage_sync_s, a last copy at the end)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from aec_dist.config import Config
+from aec_dist.learner import checkpoint
+from aec_dist.storage import RunStorage, Syncer
+
+
+class Durability:
+    def __init__(self, config: Config, run_id: str, layout: list, state: Callable[[Any], tuple],
+                 restored: bool, version: int):
+        """state: turns a snapshot's applier part into (weights, Adam state, averaged weights)."""
+        self.config, self.run_id, self.layout, self.state = config, run_id, layout, state
+        self.path = Path(config.run_dir) / checkpoint.FILE_NAME
+        self.last = {"path": str(self.path) if restored else "", "version": version,
+                     "time": time.time() if restored else 0.0}
+        """The last checkpoint written (and why the latest attempt failed, if it did)."""
+        self._lock = threading.Lock()  # one save at a time: a checkpoint never goes back a version
+        self.storage = RunStorage(config.storage) if config.storage else None
+        if self.storage is not None:  # checked here too: this node may lack what the launcher's had (credentials)
+            self.storage.check()
+            self.storage.claim(run_id)
+        self.syncer = (Syncer(self.storage, Path(config.run_dir), config.storage_sync_s, run_id)
+                       if self.storage is not None else None)
+
+    def save(self, snapshot: tuple) -> dict:
+        """snapshot: (version, counters, the applier's snapshot), taken under the server's lock."""
+        version, counters, state = snapshot
+        with self._lock:
+            if version < self.last["version"] and self.last["path"]:
+                return dict(self.last)  # a newer one is saved already
+            weights, adam, averaged = self.state(state)
+            ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
+                                         layout=self.layout, counters=counters, run_id=self.run_id, averaged=averaged)
+            try:
+                path = checkpoint.save(ckpt, self.path)
+            except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
+                self.last["error"] = f"version {version} not saved: {e.strerror or e}"
+                return dict(self.last)
+            self.last = {"path": str(path), "version": version, "time": time.time()}
+            if self.storage is not None:
+                try:
+                    self.storage.upload(path, run_id=self.run_id)
+                    self.last["stored"] = self.storage.uri
+                except Exception as e:  # noqa: BLE001 - the local checkpoint stands; the status says so
+                    self.last["error"] = f"version {version} not copied to {self.storage.uri}: {e}"
+            return dict(self.last)
+
+    def refused(self, version: int, why: str) -> dict:
+        """A checkpoint not written (the log is behind it): said, the last one stands."""
+        self.last["error"] = f"version {version} not saved: {why}"
+        return dict(self.last)
+
+    def storage_error(self) -> str:
+        return self.syncer.error if self.syncer is not None else ""
+
+    def close(self) -> str:
+        """The last copy to --storage, with everything closed and flushed; why it failed ("" if not)."""
+        if self.syncer is None:
+            return ""
+        self.syncer.stop()
+        return self.syncer.error
