@@ -1,4 +1,4 @@
-"""`python -m aec_dist.evaluate` on a small real checkpoint made here."""
+"""`python -m aec_dist.evaluate` on a small real checkpoint made here, and the aec_dist.report functions behind it."""
 
 import json
 
@@ -8,11 +8,13 @@ from PIL import Image
 
 from aec_dist import evaluate
 from aec_dist.config import Config
+from aec_dist.interfaces import CURVE_BLOCK
 from aec_dist.learner import evaluation
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.networks import AECNet
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import JsonlLogger
+from aec_dist.report import animations, curves, protocol
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
 
@@ -58,10 +60,8 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     from aec_dist.learner import checkpoint
 
     ckpt = checkpoint.load(run_dir)
-    config = ckpt.config.replace(eval_stimuli=2)
-    net = AECNet()
-    net.set_flat(ckpt.weights)
-    agent, env = Agent(net), BinocularHeadEnv(config)
+    config = ckpt.config.replace(eval_stimuli=2, eval_large_stimuli=2)
+    agent, env = Agent.from_weights(ckpt.weights), BinocularHeadEnv(config)
     try:
         assert json.loads((report / "controlled_error_set.json").read_text()) == \
             json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=2)))
@@ -76,10 +76,12 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     behaviour = json.loads((report / "behaviour_set.json").read_text())
     assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 2, 21)
     claims = json.loads((report / "claims.json").read_text())  # from the JSON beside it
-    assert claims == evaluate.claims({"controlled": json.loads((report / "controlled_error_set.json").read_text()),
+    assert claims == protocol.claims({"controlled": json.loads((report / "controlled_error_set.json").read_text()),
                                       "random_controlled": json.loads(
                                           (report / "random_weights_controlled_error_set.json").read_text()),
-                                      "behaviour": behaviour})
+                                      "behaviour": behaviour,
+                                      "test_error": json.loads((report / "test_error.json").read_text())})
+    assert claims["tilt"]["test_error"] == pytest.approx(json.loads((report / "test_error.json").read_text())["tilt"])
     # 20 iterations of pursuit at 4 px/iteration reach the +-20 deg range: the caption says so.
     assert "range (71 px) after about 18 iterations" in (report / "index.html").read_text()
 
@@ -100,7 +102,7 @@ def test_animations_show_both_eyes_untrained_beside_trained(report):
     for joint in ("vergence", "pan", "tilt"):
         path = report / f"behaviour_{joint}.gif"
         with Image.open(path) as gif:
-            assert gif.format == "GIF" and gif.n_frames == evaluate.ANIMATION_ITERATIONS + 1
+            assert gif.format == "GIF" and gif.n_frames == animations.ANIMATION_ITERATIONS + 1
             first = np.asarray(gif.convert("RGB"))
             gif.seek(gif.n_frames - 1)
             last = np.asarray(gif.convert("RGB"))
@@ -110,7 +112,7 @@ def test_animations_show_both_eyes_untrained_beside_trained(report):
 
 
 def test_a_recorded_episode_is_the_simulator_s_views_and_errors(env):
-    episode = evaluate.record_episode(env, Agent(AECNet()), "vergence", 4.0, iterations=3, distance=2.0)
+    episode = animations.record_episode(env, Agent(AECNet()), "vergence", 4.0, iterations=3, distance=2.0)
     assert episode["frames"].shape == (4, 32, 64, 3) and episode["errors"].shape == (4, 3)
     assert episode["errors"][0, 2] == pytest.approx(4.0) and episode["errors"][0, :2].tolist() == [0.0, 0.0]
 
@@ -131,7 +133,8 @@ def test_the_report_measures_the_recovery_after_each_perturbation(tmp_path):
         if step in tests:
             logger.write({"errors/test_pan": 0.1, "errors/test_tilt": 0.1, "errors/test_vergence": tests[step]}, step)
     logger.close()
-    run_curves = evaluate.training_curves([run])["new"]["runs"][0]
+    run_curves = curves.training_curves([run])["new"]["runs"][0]
+    assert run_curves["train_episode"] == list(range(CURVE_BLOCK, 801, CURVE_BLOCK))  # one point per block of episodes
     first, second = run_curves["recovery"]
     assert (first["step"], first["perturbation"], first["before"]["vergence"]) == (150, "vergence_gain=1.5", 0.5)
     assert first["episodes_to_stay_below_1"] == 500 - 150 and first["last"]["vergence"] == 0.7  # up to the next change
@@ -153,7 +156,7 @@ def test_claims_are_the_paper_s_four_numbers_per_joint():
     results = {"controlled": {"errors": errors, **{j: {"recon": trained, "greedy_action_index": greedy} for j in JOINTS}},
                "random_controlled": {"errors": errors, **{j: {"recon": flat} for j in JOINTS}},
                "behaviour": {"starts": starts, "trajectories": {j: trajectories for j in JOINTS}}}
-    claims = evaluate.claims(results)
+    claims = protocol.claims(results)
     for j in JOINTS:
         c = claims[j]
         assert c["v_shape_trained"] == pytest.approx(4.0) and c["v_shape_random"] == pytest.approx(1.0)

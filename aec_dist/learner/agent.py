@@ -39,6 +39,13 @@ class Agent:
     def __init__(self, net: AECNet):
         self.net = net
 
+    @classmethod
+    def from_weights(cls, flat: np.ndarray) -> Agent:
+        """An agent acting with flat weights in AECNet's layout (a checkpoint's, a test's)."""
+        net = AECNet()
+        net.set_flat(flat)
+        return cls(net)
+
     @torch.no_grad()
     def look(self, magno: np.ndarray) -> Look:
         """magno: (2, 12, 32, 32) uint8 for one observation, or (B, 2, 12, 32, 32)."""

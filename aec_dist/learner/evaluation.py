@@ -115,10 +115,16 @@ def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, dist
     runs = _runs(env, agent, starts, n_stimuli, distance, iterations, progress)
     result: dict = {"starts": list(starts), "n_stimuli": n_stimuli, "distance": distance, "iterations": iterations,
                     "stats": {}, "final": {}}
+    fours = [i for i, s in enumerate(starts) if abs(s) == 4]
     for joint in JOINTS:
-        final = np.array([[traj[-1] for traj in per_start] for per_start in runs[joint]])  # (starts, stimuli)
+        trajectories = np.abs(np.array(runs[joint]))  # (starts, stimuli, iterations + 1)
+        final = trajectories[:, :, -1]
         result["final"][joint] = final.tolist()
         result["stats"][joint] = summarise(final, tuple(starts))
+        # the paper's "errors of 4 removed in one or two iterations", from the same runs
+        result["stats"][joint]["by_iteration"] = {
+            "within_1": (trajectories < 1).mean(axis=(0, 1)).tolist(),
+            "from_4_within_1": (trajectories[fours] < 1).mean(axis=(0, 1)).tolist() if fours else []}
         result[joint] = result["stats"][joint]["mean"]
     return result
 
