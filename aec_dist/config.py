@@ -88,6 +88,8 @@ class Config:
     """Polyak averaging for the tested (greedy) policy: avg = d*avg + (1-d)*weights per update (0: off); acting stays raw."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """Autoencoder gradient arithmetic: auto = bf16 where the CPU has native bf16 (AMX, AVX512-BF16), else fp32."""
+    update_impl: Literal["auto", "fused", "autograd"] = "auto"
+    """Gradient code: fused = the hand-written GEMM kernel (the SPEC network only), autograd = torch autograd on networks.py (any network); auto = fused where it applies."""  # noqa: E501
     torch_threads: int = 1
     """Torch intra-op threads per process (each Ray worker asks for one CPU)."""
 
@@ -144,6 +146,12 @@ class Config:
     """Bearer token for control RPCs (visible in `ps`: prefer --grpc-token-file or AEC_GRPC_TOKEN); empty: generated."""
     grpc_token_file: str = ""
     """File holding the bearer token for control RPCs (else AEC_GRPC_TOKEN, else --grpc-token, else generated)."""
+    grpc_read_token: bool = False
+    """Require the token for reads too (GetStatus, WatchStatus, GetHistory); open reads hide paths, URIs, addresses."""
+    grpc_tls_cert: str = ""
+    """PEM certificate chain: serve gRPC over TLS (with grpc_tls_key); clients: python -m aec_dist.status --tls-ca."""
+    grpc_tls_key: str = ""
+    """PEM private key of grpc_tls_cert."""
     log_every: int = 10
     """Print progress every this many seconds."""
     tensorboard: bool = True
@@ -192,12 +200,6 @@ class Config:
         if self.batch_size > self.buffer_size:
             raise ConfigError(
                 f"batch_size ({self.batch_size}) must be <= buffer_size ({self.buffer_size})")
-        from aec_dist.sim.perturb import PerturbationError, Schedule  # here: sim imports this module
-
-        try:
-            Schedule(self.perturb)
-        except PerturbationError as e:
-            raise ConfigError(f"perturb: {e}") from None
         if not 1 <= self.shards <= 7:
             raise ConfigError(f"shards must be in 1..7 (the network's parts: 4 autoencoders, 3 critics), got {self.shards}")
         if self.shards > 1 and self.mode != "gradients":
@@ -205,6 +207,8 @@ class Config:
         if self.learner_device != "auto" and self.mode != "learner":
             raise ConfigError(f"learner_device {self.learner_device!r} is for --mode learner (gradients mode computes "
                               "on the workers' CPUs)")
+        if bool(self.grpc_tls_cert) != bool(self.grpc_tls_key):
+            raise ConfigError("grpc_tls_cert and grpc_tls_key go together: give both, or neither")
         host, sep, port = self.grpc_address.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
             raise ConfigError(f"grpc_address must be host:port, got {self.grpc_address!r}")
@@ -251,38 +255,6 @@ def worker_cpus(cpus_per_worker: float) -> float:
     """The CPUs a worker asks Ray for: cpus_per_worker down to Ray's resolution of 0.0001, so
     k workers of 1/k fit k... cores (12 x 0.1666 = 1.9992 fits 2; 12 x 0.1667 would not)."""
     return math.floor(cpus_per_worker * 10_000 + 1e-9) / 10_000
-
-
-def staleness_bound(max_staleness: int, workers: int) -> int:
-    """The bound in force: max_staleness, or with -1 (the default) 3*workers+8.
-
-    Why 3N+8: a worker has at most one push in flight. While the server keeps up, the
-    other N-1 workers each push about once during one worker's cycle, so staleness is
-    about N-1 (measured: mean 1.5 with 2 workers); when the server is the bottleneck,
-    every worker's push waits in its queue and staleness approaches 2N (measured with
-    benchmarks.scale: mean 125, p99 127 at 64 workers); N more covers uneven cycles and
-    the publishing interval, +8 the bursts of a start or a server restart. Measured: no
-    stale drop at any N run there (benchmarks/results/scale.json)."""
-    return 3 * workers + 8 if max_staleness == -1 else max_staleness
-
-
-def check_staleness_bound(max_staleness: int, workers: int, mode: str = "gradients") -> None:
-    """Refuse a bound that would drop most gradients: staleness is about workers-1, so a
-    bound below that drops more than half of them (0 with N > 1 drops almost all). In
-    learner mode no gradient is ever stale: any bound is fine."""
-    if mode == "gradients" and max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
-        raise ConfigError(
-            f"max_staleness {max_staleness} with {workers} workers would drop most gradients (their staleness is "
-            f"about workers-1 = {workers - 1}); leave it at -1 (3*workers+8 = {3 * workers + 8}) or give >= "
-            f"{2 * workers}" + (" (0, the synchronous mode, is for 1 worker)" if max_staleness == 0 else ""))
-
-
-def staleness_warning(max_staleness: int, workers: int) -> str:
-    """A warning for a bound that will drop some gradients in a normal run ("" if none)."""
-    if max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
-        return (f"warning: max_staleness {max_staleness} is below 2*workers = {2 * workers}: expect some gradients "
-                f"dropped as stale (the default, -1, is 3*workers+8 = {3 * workers + 8})")
-    return ""
 
 
 def _check_types(cfg: Config) -> None:
@@ -364,3 +336,31 @@ def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     except ConfigError as e:
         parser.error(str(e))
         raise  # unreachable: parser.error exits
+
+
+def markdown() -> str:
+    """docs/configuration.md: every field, by section, with its flag, default and docstring
+    (generated: `python -m aec_dist.config > docs/configuration.md`; a test checks it is current)."""
+    hints, docs, sections = typing.get_type_hints(Config), field_docs(), field_groups()
+    lines = ["# Configuration", "",
+             "Every flag of `python -m aec_dist.launch` (and `aec_dist.sweep`, `aec_dist.evaluate`'s checkpoints) "
+             "is a field of one dataclass, `aec_dist/config.py`. `--config FILE.json|.toml` reads field values "
+             "from a file; flags override it. Bad values are refused at start-up with the field's name.", "",
+             "Generated from the dataclass's docstrings by `python -m aec_dist.config > docs/configuration.md`: "
+             "edit the docstrings, not this page.", ""]
+    current = None
+    for f in dataclasses.fields(Config):
+        if sections.get(f.name) != current:
+            current = sections.get(f.name)
+            lines += ["", f"## {current}", "", "| flag | default | meaning |", "|---|---|---|"]
+        hint = hints[f.name]
+        kind = ("|".join(typing.get_args(hint)) if typing.get_origin(hint) is Literal
+                else "" if hint is bool else hint.__name__.upper())
+        flag = f"`--{f.name.replace('_', '-')}" + (f" {kind}`" if kind else "` / `--no-" + f.name.replace("_", "-") + "`")
+        meaning = docs.get(f.name, "").replace("|", "\\|")
+        lines.append(f"| {flag} | `{f.default!r}` | {meaning} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(markdown(), end="")

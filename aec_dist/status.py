@@ -90,21 +90,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the run to answer")
     parser.add_argument("--resize", type=int, metavar="N", default=None,
                         help="change the run's number of workers to N (needs the token)")
-    parser.add_argument("--token-file", default="", help="the run's control token (<run dir>/grpc_token); "
-                        "else $AEC_GRPC_TOKEN")
+    parser.add_argument("--token-file", default="", help="the run's token (<run dir>/grpc_token), for control calls "
+                        "and, given, for reads (their whole config; a --grpc-read-token run needs it); else "
+                        "$AEC_GRPC_TOKEN")
+    parser.add_argument("--tls-ca", default="", metavar="PEM",
+                        help="connect over TLS, trusting this certificate (a run with --grpc-tls-cert)")
     args = parser.parse_args(argv)
-    if args.interval < 0:
-        parser.error("--interval must be >= 0")
+    if args.interval < 0 or 0 < args.interval < 0.1:
+        parser.error("--interval must be 0 (on change) or >= 0.1")
     if args.resize is not None:
         return resize(args, parser)
-    with grpc.insecure_channel(args.address) as channel:
+    token = read_token(args, parser, required=False)
+    metadata = [("authorization", f"Bearer {token}")] if token else None
+    with channel_for(args, parser) as channel:
         stub = pb_grpc.StatusServiceStub(channel)
         try:
             if args.watch:
-                for status in stub.WatchStatus(pb.WatchStatusRequest(interval_s=args.interval)):
+                for status in stub.WatchStatus(pb.WatchStatusRequest(interval_s=args.interval), metadata=metadata):
                     show(status, args.json)
             else:
-                show(stub.GetStatus(pb.GetStatusRequest(), timeout=args.timeout), args.json)
+                show(stub.GetStatus(pb.GetStatusRequest(), timeout=args.timeout, metadata=metadata), args.json)
         except grpc.RpcError as e:
             if e.code() == grpc.StatusCode.UNAVAILABLE:
                 print(f"error: no aec_dist run answers at {args.address} (is a launch running there?)",
@@ -117,23 +122,46 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def resize(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    if not 1 <= args.resize <= 10_000:
-        parser.error(f"--resize must be in [1, 10000], got {args.resize}")
+def read_token(args: argparse.Namespace, parser: argparse.ArgumentParser, required: bool) -> str:
     try:
         token = (Path(args.token_file).read_text().strip() if args.token_file
                  else os.environ.get("AEC_GRPC_TOKEN", ""))
     except OSError as e:
         parser.error(f"cannot read --token-file {args.token_file}: {e.strerror}")
-    if not token:
+    if required and not token:
         parser.error("--resize needs the run's token: --token-file <run dir>/grpc_token, or $AEC_GRPC_TOKEN")
-    with grpc.insecure_channel(args.address) as channel:
+    return token
+
+
+def channel_for(args: argparse.Namespace, parser: argparse.ArgumentParser) -> grpc.Channel:
+    if not args.tls_ca:
+        return grpc.insecure_channel(args.address)
+    try:
+        root = Path(args.tls_ca).read_bytes()
+    except OSError as e:
+        parser.error(f"cannot read --tls-ca {args.tls_ca}: {e.strerror}")
+    return grpc.secure_channel(args.address, grpc.ssl_channel_credentials(root_certificates=root))
+
+
+RESIZE_MARGIN_S = 90.0
+"""Beyond the run's --placement-timeout-s: telling the server, starting the workers."""
+
+
+def resize(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not 1 <= args.resize <= 10_000:
+        parser.error(f"--resize must be in [1, 10000], got {args.resize}")
+    metadata = [("authorization", f"Bearer {read_token(args, parser, required=True)}")]
+    with channel_for(args, parser) as channel:
         stub = pb_grpc.StatusServiceStub(channel)
-        try:  # a new worker may wait for its CPU (the launch's --placement-timeout-s)
-            reply = stub.ResizeWorkers(pb.ResizeWorkersRequest(workers=args.resize), timeout=max(args.timeout, 120.0),
-                                       metadata=[("authorization", f"Bearer {token}")])
+        try:  # a new worker may wait for its CPU as long as the run's --placement-timeout-s: wait as long
+            config = stub.GetStatus(pb.GetStatusRequest(), timeout=args.timeout, metadata=metadata).config
+            wait_s = float(config.get("placement_timeout_s", 60.0)) + RESIZE_MARGIN_S
+            reply = stub.ResizeWorkers(pb.ResizeWorkersRequest(workers=args.resize), timeout=max(args.timeout, wait_s),
+                                       metadata=metadata)
         except grpc.RpcError as e:
-            print(f"error: {e.code().name}: {e.details()}", file=sys.stderr)
+            print(f"error: {e.code().name}: {e.details()}"
+                  + (" (the resize may still finish: see python -m aec_dist.status)"
+                     if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED else ""), file=sys.stderr)
             return 1
     print(f"workers {reply.workers}" + (f", added {list(reply.added)}" if reply.added else "")
           + (f", removing {list(reply.removed)} after their push in flight" if reply.removed else "")

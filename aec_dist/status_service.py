@@ -1,9 +1,15 @@
 """The gRPC status service of a run (protos/aec_dist/v1/status.proto).
 
 An asyncio gRPC server in a thread of the launcher: watchers are coroutines, not
-threads, so any number of WatchStatus streams cannot starve unary calls. Reads come
-from the launcher's latest snapshot (refreshed twice a second); control calls need
-`authorization: Bearer <token>` and run Ray calls in an executor thread.
+threads. Reads come from the launcher's latest snapshot (refreshed every second);
+control calls need `authorization: Bearer <token>` and run Ray calls in a thread pool
+of their own, so no read (GetHistory's) can queue them.
+
+Reads are open unless --grpc-read-token (then they need the token too); open reads show
+the config without its paths, URIs and cluster address. Bounded: at most MAX_STREAMS
+WatchStatus streams at once (RESOURCE_EXHAUSTED beyond), an interval of 0 (on change)
+or at least MIN_INTERVAL_S, at most MAX_HISTORY_POINTS loss points. TLS with
+--grpc-tls-cert/--grpc-tls-key (a non-loopback bind without it is said at start).
 
 Also serves the standard health service (NOT_SERVING before shutdown) and reflection.
 The port is bound exclusively (SO_REUSEPORT off): a port already taken is an error.
@@ -12,27 +18,35 @@ The port is bound exclusively (SO_REUSEPORT off): a port already taken is an err
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
 import math
 import os
 import secrets
+import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import grpc
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from aec_dist.interfaces import STAT_SUFFIXES
-from aec_dist.sim.head import JOINTS
+from aec_dist.interfaces import Status, TestErrors
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 
 SERVICE = pb.DESCRIPTOR.services_by_name["StatusService"].full_name
 TOKEN_FILE = "grpc_token"
 WATCH_POLL_S = 0.25
+MIN_INTERVAL_S = 0.1
+MAX_STREAMS = 16
+MAX_HISTORY_POINTS = 5000
+PRIVATE_CONFIG = ("run_dir", "resume", "storage", "stimuli", "address", "grpc_token_file", "grpc_tls_cert",
+                  "grpc_tls_key")
+"""Config fields an open read does not show: where the run's files, copies and cluster are."""
 
 
 class GrpcError(RuntimeError):
@@ -42,7 +56,7 @@ class GrpcError(RuntimeError):
 class RunControl(Protocol):
     """What the service needs of a run (the Launcher provides it)."""
 
-    def snapshot(self) -> dict[str, Any]: ...
+    def snapshot(self) -> Status: ...
 
     def curves(self, max_points: int) -> dict[str, list]: ...
 
@@ -64,115 +78,130 @@ def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
         or given or secrets.token_urlsafe(32)
     path = Path(run_dir) / TOKEN_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(token + "\n")
-    os.chmod(path, 0o600)  # also when the file existed with wider permissions
+    # a new file, 0600 from its creation (mkstemp), moved over the old one: the token is never
+    # written into a file that someone else can read, even for a moment
+    fd, tmp = tempfile.mkstemp(prefix=f".{TOKEN_FILE}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(token + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return token
 
 
-def to_proto(snap: dict[str, Any]) -> pb.Status:
-    """The launcher's snapshot (the parameter server's status plus the run's state)."""
-    msg = pb.Status(run_id=snap.get("run_id", ""), state=snap.get("run_state", "starting"),
-                    updated_at=snap.get("status_time", 0.0), stop_reason=snap.get("stop_reason", ""),
-                    error=snap.get("error", ""))
-    # Reads are open: the control token never appears in them.
-    msg.config.update({k: ("<set>" if k == "grpc_token" and v else str(v)) for k, v in snap.get("config", {}).items()})
-    if "counters" not in snap:
-        return msg
-    c = snap["counters"]
-    msg.weight_version = snap["version"]
-    msg.updates_applied = c["updates_applied"]
-    msg.updates_dropped.update({k[len("dropped_"):]: v for k, v in c.items() if k.startswith("dropped_")})
-    msg.episodes, msg.episodes_target = c["episodes"], snap["episodes_target"]
-    msg.server_incarnation, msg.server_restarts = snap["incarnation"], c.get("restarts", 0)
-    msg.server_node_id, msg.server_pid = snap.get("node", ""), snap.get("pid", 0)
-    msg.workers_target, msg.writer_backlog = snap.get("workers_target", 0), snap.get("writer_backlog", 0)
-    msg.push_backlog, msg.mode = snap.get("push_backlog", 0.0), snap.get("mode", "")
-    msg.learner_device = snap.get("learner_device", "")
-    msg.shard_versions.extend(shard["version"] for shard in snap.get("shards", []))
-    if "perturbation" in snap:
-        msg.perturbation, msg.perturbation_since = snap["perturbation"]["text"], snap["perturbation"]["since"]
-    for index, w in sorted(snap["workers"].items()):
-        msg.workers.add(index=int(index), state=w["state"], node_id=w.get("node", ""), pid=w.get("pid", 0),
-                        episodes=w.get("episodes", 0), last_staleness=w.get("last_staleness", 0),
-                        last_heartbeat=w.get("last_heartbeat", 0.0), heartbeat_age_s=w.get("heartbeat_age_s", 0.0),
-                        restarts=w.get("restarts", 0), last_loss=w.get("last_loss", ""))
-    msg.throughput.episodes_per_s = snap["throughput"]["episodes_per_s"]
-    msg.throughput.updates_per_s = snap["throughput"]["updates_per_s"]
-    msg.latest.update({k: float(v) for k, v in snap["latest"].items() if isinstance(v, (int, float))})
-    if snap.get("tests"):
-        msg.latest_test.CopyFrom(_test(snap["tests"]))
-    if snap.get("large_test"):
-        msg.latest_large_test.CopyFrom(_test(snap["large_test"], "large_test"))
-    s = snap["staleness"]
-    msg.staleness.mean, msg.staleness.max, msg.staleness.bound = s["mean"], s["max"], s["bound"]
-    msg.staleness.histogram.update({int(k): int(v) for k, v in s["histogram"].items()})  # deprecated field
-    msg.staleness.buckets.extend(pb.StalenessBucket(staleness=int(k), count=int(v))
-                                 for k, v in sorted(s["histogram"].items(), key=lambda kv: int(kv[0])))
-    ck = snap["checkpoint"]
-    msg.last_checkpoint.path, msg.last_checkpoint.version, msg.last_checkpoint.time = ck["path"], ck["version"], ck["time"]
-    msg.last_checkpoint.error = ck.get("error", "")
+def to_proto(status: Status, private: bool = True) -> pb.Status:
+    """A run's Status as the gRPC message: the same field names, one to one; the nested
+    messages from their dataclasses (the fields the proto lacks are left out). The token is
+    never in it; private=False (an open read) leaves out PRIVATE_CONFIG too."""
+    msg = pb.Status()
+    for f in pb.Status.DESCRIPTOR.fields:
+        value = getattr(status, f.name)
+        if f.name == "config":
+            msg.config.update({k: ("<set>" if v else "") if k == "grpc_token" or (k in PRIVATE_CONFIG and not private)
+                               else str(v) for k, v in value.items()})
+        elif f.name == "workers":
+            msg.workers.extend(_message(pb.WorkerStatus, w) for _, w in sorted(value.items()))
+        elif f.name == "staleness":
+            msg.staleness.CopyFrom(_message(pb.Staleness, value, histogram={int(k): int(v) for k, v in
+                                                                              value.histogram.items()}))
+            msg.staleness.buckets.extend(pb.StalenessBucket(staleness=int(k), count=int(v))
+                                         for k, v in sorted(value.histogram.items(), key=lambda kv: int(kv[0])))
+        elif f.name in ("latest_test", "latest_large_test"):
+            getattr(msg, f.name).CopyFrom(_test(value))
+        elif f.message_type is not None and f.label != f.LABEL_REPEATED:
+            getattr(msg, f.name).CopyFrom(_message(getattr(pb, f.message_type.name), value))
+        elif f.message_type is not None:  # a map
+            getattr(msg, f.name).update({k: v for k, v in value.items() if isinstance(v, (int, float, str))})
+        elif f.label == f.LABEL_REPEATED:
+            getattr(msg, f.name).extend(value)
+        else:
+            setattr(msg, f.name, value)
     return msg
 
 
-def _test(record: dict, prefix: str = "test") -> pb.TestErrors:
-    """A test record of the log (a periodic one, or with prefix "large_test" a large one)."""
-    msg = pb.TestErrors(available=True, episode=int(record["step"]), version=int(record.get("eval/version", 0)),
-                        stimuli=int(record.get("eval/stimuli", 0)), weights=str(record.get("eval/weights", "raw")),
-                        **{j: float(record[f"errors/{prefix}_{j}"]) for j in JOINTS})
-    for field, name in (("joints", prefix), ("raw", f"{prefix}_raw")):
-        for j in JOINTS:
-            if f"errors/{name}_{j}_ci_lo" in record:  # (records written before issue 27 have the mean only)
-                getattr(msg, field)[j].CopyFrom(pb.JointTest(**{
-                    key: float(record[f"errors/{name}_{j}{suffix}"]) for key, suffix in STAT_SUFFIXES.items()}))
-    return msg
+def _message(cls, value, **overrides):
+    """A proto message from a dataclass of the same field names (those the message has)."""
+    names = {f.name for f in cls.DESCRIPTOR.fields} - set(overrides)
+    return cls(**{k: v for k, v in dataclasses.asdict(value).items() if k in names}, **overrides)
 
 
-def change_key(snap: dict[str, Any]) -> tuple:
+def _test(test: TestErrors) -> pb.TestErrors:
+    return _message(pb.TestErrors, test, joints={j: _message(pb.JointTest, t) for j, t in test.joints.items()},
+                    raw={j: _message(pb.JointTest, t) for j, t in test.raw.items()})
+
+
+def change_key(status: Status) -> tuple:
     """What WatchStatus compares: everything but clocks and rolling means."""
-    workers = tuple((i, w["state"], w.get("episodes"), w.get("restarts")) for i, w in
-                    sorted(snap.get("workers", {}).items()))
-    tests, large = snap.get("tests") or {}, snap.get("large_test") or {}
-    return (snap.get("run_state"), snap.get("version"), str(snap.get("counters")), workers, tests.get("step"),
-            large.get("step"), snap.get("stop_reason"))
+    workers = tuple((i, w.state, w.episodes, w.restarts) for i, w in sorted(status.workers.items()))
+    return (status.state, status.weight_version, status.episodes, str(status.updates_dropped), workers,
+            status.latest_test.episode, status.latest_large_test.episode, status.stop_reason)
 
 
 class StatusServicer(pb_grpc.StatusServiceServicer):
-    def __init__(self, run: RunControl, token: str):
+    def __init__(self, run: RunControl, token: str, read_token: bool = False):
         self.run = run
         self._token = f"Bearer {token}".encode()
+        self.read_token = read_token
+        self.streams = 0
+        # control calls and reads each in a pool of their own: a slow GetHistory never delays a StopRun
+        self._control = ThreadPoolExecutor(2, thread_name_prefix="grpc-control")
+        self._reads = ThreadPoolExecutor(2, thread_name_prefix="grpc-reads")
+
+    def _authorised(self, context) -> bool:
+        given = dict(context.invocation_metadata()).get("authorization", "")
+        return hmac.compare_digest(given.encode(), self._token)
 
     async def _authorise(self, context) -> None:
-        given = dict(context.invocation_metadata()).get("authorization", "")
-        if not hmac.compare_digest(given.encode(), self._token):
+        if not self._authorised(context):
             await context.abort(grpc.StatusCode.UNAUTHENTICATED,
                                 "control calls need 'authorization: Bearer <token>' (see <run dir>/grpc_token)")
 
+    async def _read(self, context) -> bool:
+        """Whether this read may see the private config; refused without the token where reads need it."""
+        if self.read_token:
+            if not self._authorised(context):
+                await context.abort(grpc.StatusCode.UNAUTHENTICATED,
+                                    "this run's reads need 'authorization: Bearer <token>' too (--grpc-read-token)")
+            return True
+        return self._authorised(context)
+
     async def GetStatus(self, request, context):
-        return to_proto(self.run.snapshot())
+        return to_proto(self.run.snapshot(), private=await self._read(context))
 
     async def WatchStatus(self, request, context):
+        private = await self._read(context)
         interval = request.interval_s
-        if not math.isfinite(interval) or not 0 <= interval <= 3600:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"interval_s must be in [0, 3600], got {interval}")
-        last = None
-        while True:
-            snap = self.run.snapshot()
-            key = change_key(snap)
-            if interval > 0 or key != last:
-                last = key
-                yield to_proto(snap)
-                if snap.get("run_state") in ("done", "stopped", "failed"):
-                    return
-            await asyncio.sleep(interval if interval > 0 else WATCH_POLL_S)
+        if not math.isfinite(interval) or not (interval == 0 or MIN_INTERVAL_S <= interval <= 3600):
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"interval_s must be 0 (on change) or in "
+                                f"[{MIN_INTERVAL_S}, 3600], got {interval}")
+        if self.streams >= MAX_STREAMS:
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{MAX_STREAMS} WatchStatus streams are open "
+                                "already: close one, or poll with GetStatus")
+        self.streams += 1
+        try:
+            last = None
+            while True:
+                status = self.run.snapshot()
+                key = change_key(status)
+                if interval > 0 or key != last:
+                    last = key
+                    yield to_proto(status, private)
+                    if status.state in ("done", "stopped", "failed"):
+                        return
+                await asyncio.sleep(interval if interval > 0 else WATCH_POLL_S)
+        finally:
+            self.streams -= 1
 
     async def GetHistory(self, request, context):
-        if not 0 <= request.max_points <= 100_000:
+        await self._read(context)
+        if not 0 <= request.max_points <= MAX_HISTORY_POINTS:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                                f"max_points must be in [0, 100000], got {request.max_points}")
-        curves = await asyncio.get_running_loop().run_in_executor(None, self.run.curves, request.max_points or 500)
-        history = pb.History(tests=[_test(t) for t in curves["tests"]])
+                                f"max_points must be in [0, {MAX_HISTORY_POINTS}], got {request.max_points}")
+        curves = await asyncio.get_running_loop().run_in_executor(self._reads, self.run.curves,
+                                                                  request.max_points or 500)
+        history = pb.History(tests=[_test(TestErrors.from_record(t)) for t in curves["tests"]])
         for point in curves["losses"]:
             history.losses.add(episode=int(point["episode"]),
                                values={k: float(v) for k, v in point.items() if k not in ("episode", "n")})
@@ -181,7 +210,7 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
     async def RequestCheckpoint(self, request, context):
         await self._authorise(context)
         try:
-            info = await asyncio.get_running_loop().run_in_executor(None, self.run.request_checkpoint)
+            info = await asyncio.get_running_loop().run_in_executor(self._control, self.run.request_checkpoint)
         except Exception as e:  # noqa: BLE001 - reported to the caller, the run goes on
             await context.abort(grpc.StatusCode.UNAVAILABLE, f"checkpoint failed: {e}")
         if info.get("error"):
@@ -201,7 +230,7 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
         if not 1 <= request.workers <= 10_000:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"workers must be in [1, 10000], got {request.workers}")
         try:
-            done = await asyncio.get_running_loop().run_in_executor(None, self.run.resize, request.workers)
+            done = await asyncio.get_running_loop().run_in_executor(self._control, self.run.resize, request.workers)
         except ValueError as e:  # ResizeError: a bad count for the run, or no CPU for the new workers
             await context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
         except Exception as e:  # noqa: BLE001 - reported to the caller, the run goes on
@@ -246,8 +275,10 @@ class StatusServer:
     """Runs the asyncio gRPC server in a daemon thread; start() raises GrpcError if the
     address cannot be bound."""
 
-    def __init__(self, run: RunControl, address: str, token: str):
-        self.run, self.address, self.token = run, address, token
+    def __init__(self, run: RunControl, address: str, token: str, read_token: bool = False,
+                 tls: tuple[bytes, bytes] | None = None):
+        """tls: (certificate chain, private key), PEM."""
+        self.run, self.address, self.token, self.read_token, self.tls = run, address, token, read_token, tls
         self.port = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: grpc.aio.Server | None = None
@@ -279,14 +310,18 @@ class StatusServer:
 
     async def _start(self) -> None:
         server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
-        server.add_generic_rpc_handlers((_handlers(StatusServicer(self.run, self.token)),))
+        server.add_generic_rpc_handlers((_handlers(StatusServicer(self.run, self.token, self.read_token)),))
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         for name in ("", SERVICE):
             await self._health.set(name, health_pb2.HealthCheckResponse.SERVING)
         reflection.enable_server_reflection([SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
         try:
-            self.port = server.add_insecure_port(self.address)
+            if self.tls is not None:
+                key_pair = ((self.tls[1], self.tls[0]),)
+                self.port = server.add_secure_port(self.address, grpc.ssl_server_credentials(key_pair))
+            else:
+                self.port = server.add_insecure_port(self.address)
         except RuntimeError as e:
             raise GrpcError(f"the address is taken or invalid ({e})") from e
         if self.port == 0:

@@ -26,20 +26,20 @@ import time
 import typing
 from pathlib import Path
 
-import numpy as np
-
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
 from aec_dist.config import Config, ConfigError, build_parser, config_from_args, worker_cpus
 from aec_dist.hardware import machine
+from aec_dist.interfaces import Status
 from aec_dist.learner.checkpoint import CheckpointError
 from aec_dist.learner.update import PrecisionError
+from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, table, write_summary
+from aec_dist.run.console import Console
+from aec_dist.run.driver import RunFailed, grpc_host, serve_status, train
+from aec_dist.run.launcher import Launcher, LaunchError, with_learner_device
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
-from aec_dist.status_service import StatusServer, resolve_token
+from aec_dist.status_service import resolve_token
 
-SWEEP_FILE = "sweep.json"
-TRIAL_FILE = "trial.json"
-"""Written by a trial when it has finished (training, final evaluation, protocol): its results."""
 GRPC_ADDRESS_FILE = "grpc_address"
 BUILTIN = "builtin"
 """--cross-stimuli's name for the photos bundled with scikit-image."""
@@ -115,15 +115,10 @@ def _slug(value) -> str:
     return "".join(ch if ch.isalnum() or ch in ".-" else "-" for ch in str(value).rstrip("/").split("/")[-1])
 
 
-def group_key(overrides: dict) -> str:
-    """The trials whose results are pooled (mean and spread over seeds): all but the seed."""
-    return " ".join(f"{k}={v}" for k, v in overrides.items() if k != "seed")
-
-
 def trial_config(base: Config, trial: dict, sweep_dir: Path) -> Config:
     """A trial's run: its overrides, its own run directory and gRPC port, absolute paths."""
     return launch.absolute_paths(base.replace(**trial["overrides"], run_dir=str(sweep_dir / "trials" / trial["name"]),
-                                              grpc_address=f"{base.grpc_address.rpartition(':')[0]}:0"))
+                                              grpc_address=f"{grpc_host(base.grpc_address)}:0"))
 
 
 def trial_cpus(config: Config) -> list[dict]:
@@ -161,42 +156,36 @@ def run_trial(params: dict) -> None:
 
 
 def _train(cfg: Config, reserved) -> dict:
-    """The trial's run, from start (or its checkpoint) to the final evaluation."""
+    """The trial's run, from start (or its checkpoint) to the final evaluation: the same
+    sequence as a launch (run.driver), its status on gRPC, its progress reported to Tune."""
     from ray import tune
 
     run_dir = Path(cfg.run_dir)
-    launcher = launch.Launcher(cfg, reserved=reserved)
-    status_server = StatusServer(launcher, cfg.grpc_address, resolve_token(cfg.run_dir))
-    start = time.time()
+    launcher = Launcher(cfg, reserved=reserved)
+    console = Console()
+    status_server, address = serve_status(launcher, cfg, resolve_token(cfg.run_dir))
+    (run_dir / GRPC_ADDRESS_FILE).write_text(address + "\n")
+    console.line(f"trial {run_dir.name}: status on grpc://{address}")
+    last = [0.0]
+
+    def on_status(status: Status) -> None:
+        if time.time() - last[0] >= REPORT_EVERY_S:
+            last[0] = time.time()
+            tune.report(_progress_metrics(status))
+
     try:
-        status_server.start()
-        address = f"{cfg.grpc_address.rpartition(':')[0]}:{status_server.port}"
-        (run_dir / GRPC_ADDRESS_FILE).write_text(address + "\n")
-        launcher.start()
-        launcher.run.set(state="running")
-        first = launcher.run.status["counters"]["episodes"]
-        print(f"trial {run_dir.name}: {cfg.workers} workers, status on grpc://{address}"
-              + (f", resumed at version {launcher.run.status['version']}" if cfg.resume else ""), flush=True)
-        show = launch.progress_printer(cfg.log_every, start, first)
-        last = [0.0]
-
-        def on_status(status: dict) -> None:
-            show(status)
-            if time.time() - last[0] >= REPORT_EVERY_S:
-                last[0] = time.time()
-                tune.report(_progress_metrics(status))
-
-        completed, ckpt = launch.drive(launcher, on_status)
-        if not completed or not launcher.run.final_test:  # Tune retries it (on --resume) from the checkpoint
-            raise RuntimeError(f"trial {run_dir.name} " + (f"stopped before its end ({launcher.run.stop_reason})"
-                                                           if not completed else "had no final evaluation"))
-        status = launcher.run.status
-        return {"name": run_dir.name, "episodes": status["counters"]["episodes"], "version": ckpt["version"],
-                "final_test": slim_test(launcher.run.final_test), "train_s": time.time() - start,
-                "episodes_per_s": (status["counters"]["episodes"] - first) / max(time.time() - start, 1e-9)}
+        outcome = train(launcher, console, on_status)
+    except RunFailed as e:  # Tune retries it (on --resume) from the checkpoint
+        raise RuntimeError(f"trial {run_dir.name} failed: {e.what}") from e
     finally:
-        launcher.shutdown()
         status_server.stop()
+    if not outcome.completed or not outcome.final_test:
+        raise RuntimeError(f"trial {run_dir.name} " + (f"stopped before its end ({launcher.run.stop_reason})"
+                                                       if not outcome.completed else "had no final evaluation"))
+    episodes = launcher.run.status.episodes
+    return {"name": run_dir.name, "episodes": episodes, "version": outcome.checkpoint["version"],
+            "final_test": slim_test(outcome.final_test), "train_s": outcome.elapsed,
+            "episodes_per_s": (episodes - outcome.first_episodes) / max(outcome.elapsed, 1e-9)}
 
 
 def slim_test(test: dict) -> dict:
@@ -211,10 +200,9 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     """The paper's claims on the trial's final weights (the tested policy's: averaged with
     --ema-decay; n_stimuli 0: none), and the large test on another stimulus set
     (generalisation) if one is given; on the nominal head, as aec_dist.evaluate."""
-    from aec_dist import evaluate
     from aec_dist.learner import checkpoint, evaluation
     from aec_dist.learner.agent import Agent
-    from aec_dist.learner.networks import AECNet
+    from aec_dist.report.protocol import claims, run_protocol
     from aec_dist.sim.env import BinocularHeadEnv
 
     ckpt = checkpoint.load(cfg.run_dir)
@@ -222,24 +210,24 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     config = cfg.replace(tensorboard=False)
     out: dict = {"protocol_stimuli": n_stimuli}
     if n_stimuli:
-        out["claims"] = evaluate.claims(evaluate.run_protocol(config, weights, n_stimuli))
+        out["claims"] = claims(run_protocol(config, weights, n_stimuli))
     if cross_stimuli:
         other = "" if cross_stimuli == BUILTIN else cross_stimuli
         env = BinocularHeadEnv(config.replace(stimuli=other))
-        net = AECNet()
-        net.set_flat(weights)
         try:
-            test = evaluation.test_error(env, Agent(net), n_stimuli=cfg.eval_large_stimuli, distance=cfg.eval_distance)
+            test = evaluation.test_error(env, Agent.from_weights(weights), n_stimuli=cfg.eval_large_stimuli,
+                                         distance=cfg.eval_distance)
         finally:
             env.close()
         out["cross_test"] = {"stimuli": other or "built-in", **slim_test(test)}
     return out
 
 
-def _progress_metrics(status: dict) -> dict:
-    metrics = {"episodes": status["counters"]["episodes"], "version": status["version"],
-               "episodes_per_s": status["throughput"]["episodes_per_s"], "finished": False}
-    metrics.update({k: v for k, v in (status.get("tests") or {}).items() if k.startswith("errors/")})
+def _progress_metrics(status: Status) -> dict:
+    metrics = {"episodes": status.episodes, "version": status.weight_version,
+               "episodes_per_s": status.throughput.episodes_per_s, "finished": False}
+    if status.latest_test.available:
+        metrics.update({f"errors/test_{j}": getattr(status.latest_test, j) for j in JOINTS})
     return metrics
 
 
@@ -275,148 +263,6 @@ def tuner(sweep_dir: Path, spec: dict, restore: bool):
                                     trial_dirname_creator=lambda t: t.config["trial"]))
 
 
-def summarise(sweep_dir: Path) -> dict:
-    """Every trial's configuration, curves and results, and per group (all but the seed)
-    their means and standard deviations: the summary.json of the sweep."""
-    from aec_dist import evaluate
-
-    spec = json.loads((sweep_dir / SWEEP_FILE).read_text())
-    out_trials, groups = [], {}
-    for t in spec["trials"]:
-        run_dir = sweep_dir / "trials" / t["name"]
-        result = json.loads((run_dir / TRIAL_FILE).read_text()) if (run_dir / TRIAL_FILE).is_file() else None
-        curves = evaluate.training_curves([run_dir])
-        run = next(iter(curves.values()))["runs"][0] if curves else None
-        record = {"name": t["name"], "overrides": t["overrides"], "run_dir": str(run_dir), "finished": bool(result),
-                  "config": evaluate._run_config(run_dir) or None,
-                  "episodes": result["episodes"] if result else (run["test_episode"][-1] if run and run["test_episode"]
-                                                                 else 0)}
-        if run:
-            record["test_curve"] = {"episode": run["test_episode"], **{j: run[f"test_{j}"] for j in JOINTS}}
-            record["train_curve"] = {"episode": run["train_episode"], **{j: run[f"train_{j}"] for j in JOINTS}}
-            record["episodes_to_stay_below_1"] = evaluate.episodes_to_subpixel(run)
-        if result:
-            record.update({k: result[k] for k in ("final_test", "claims", "cross_test", "train_s", "episodes_per_s",
-                                                  "protocol_stimuli", "machine") if k in result})
-        out_trials.append(record)
-        groups.setdefault(group_key(t["overrides"]), []).append((record, run))
-    return {"sweep_dir": str(sweep_dir), "grid": spec["grid"], "base": spec["base"], "trials": out_trials,
-            "groups": {k: _pool(v) for k, v in groups.items()}}
-
-
-def write_summary(sweep_dir: Path) -> dict:
-    summary = summarise(sweep_dir)
-    (sweep_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    report(summary, sweep_dir / "report")
-    return summary
-
-
-def _mean_std(values: list[float]) -> dict:
-    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)} if values else None
-
-
-def _pool(trials: list[tuple[dict, dict | None]]) -> dict:
-    """A group's means and standard deviations over its finished trials: (record, curves) pairs."""
-    from aec_dist import evaluate
-
-    records = [r for r, _ in trials]
-    done = [r for r in records if r["finished"]]
-    out: dict = {"seeds": [r["overrides"].get("seed") for r in records], "finished": len(done)}
-    out["final_test"] = {j: _mean_std([r["final_test"][j] for r in done]) for j in JOINTS}
-    out["cross_test"] = {j: _mean_std([r["cross_test"][j] for r in done if "cross_test" in r]) for j in JOINTS}
-    out["subpixel_all_at_end"] = (sum(all(r["final_test"][j] < 1 for j in JOINTS) for r in done) / len(done)
-                                  if done else None)
-    out["episodes_to_stay_below_1"] = {}
-    for j in (*JOINTS, "all"):
-        reached = [r["episodes_to_stay_below_1"][j] for r in done if r["episodes_to_stay_below_1"][j] is not None]
-        out["episodes_to_stay_below_1"][j] = {**(_mean_std(reached) or {"mean": None, "std": None, "n": 0}),
-                                              "never": len(done) - len(reached)}
-    claims = [r["claims"] for r in done if "claims" in r]
-    out["claims"] = {j: {k: _mean_std([c[j][k] for c in claims]) for k in claims[0][j]} for j in JOINTS} if claims else {}
-    runs = [run for r, run in trials if r["finished"] and run]
-    if runs:
-        pooled = evaluate.pool_runs(runs)
-        for kind in ("test", "train"):
-            out[f"{kind}_curve"] = {"episode": pooled[f"{kind}_episode"],
-                                    **{j: {k: pooled[f"{kind}_{j}_{k}"] for k in ("mean", "std")} for j in JOINTS}}
-    return out
-
-
-def _pm(stat: dict | None, digits: int = 2) -> str:
-    if not stat or stat.get("mean") is None:
-        return "-"
-    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
-
-
-def tables(summary: dict) -> list[tuple[list[str], list[list[str]]]]:
-    """The sweep's numbers as (header, rows) tables: results per group, and the claims per
-    group and joint (left out when no trial has finished its protocol)."""
-    results = [[key, f"{g['finished']}/{len(g['seeds'])}", " / ".join(_pm(g["final_test"][j]) for j in JOINTS),
-                f"{_pm(below, 0)} (never: {below['never']})",
-                "-" if g["subpixel_all_at_end"] is None else f"{g['subpixel_all_at_end']:.0%}",
-                " / ".join(_pm(g["cross_test"][j]) for j in JOINTS)]
-               for key, g in summary["groups"].items() for below in [g["episodes_to_stay_below_1"]["all"]]]
-    claims = [[key, j, f"{_pm(c['v_shape_trained'])} ({_pm(c['v_shape_random'])})", _pm(c["diagonal"]),
-               f"{_pm(c.get('from_4_within_1_after_1'))} / {_pm(c.get('from_4_within_1_after_2'))}",
-               f"{_pm(c['within_1_after_1'])} / {_pm(c['within_1_after_2'])}"]
-              for key, g in summary["groups"].items() for j, c in g["claims"].items()]
-    out = [(["group", "seeds done", "final test error pan / tilt / vergence", "episodes until < 1 stays (all joints)",
-             "sub-pixel at end", "cross-stimuli test error"], results)]
-    if claims:
-        out.append((["group", "joint", "V-shape: error 4 over 0, trained (random)", "diagonal policy",
-                     "within 1 after 1 / 2 iterations, from ±4", "same, all starts −4…4"], claims))
-    return out
-
-
-def table(summary: dict) -> str:
-    """The sweep's tables as Markdown (the README's Results take it as it is)."""
-    line = lambda cells: "| " + " | ".join(cells) + " |"  # noqa: E731
-    return "\n\n".join("\n".join([line(header), "|" + "---|" * len(header), *map(line, rows)])
-                       for header, rows in tables(summary)) + "\n"
-
-
-def report(summary: dict, out: Path) -> None:
-    """The paper's training figure (mean and standard deviation over seeds per group, test
-    error greedy and training error epsilon-greedy per joint) and the tables, as HTML."""
-    import html
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7), sharex=True)
-    for key, g in summary["groups"].items():
-        for row, kind in enumerate(("test", "train")):
-            if f"{kind}_curve" not in g:
-                continue
-            x = np.array(g[f"{kind}_curve"]["episode"])
-            for col, j in enumerate(JOINTS):
-                mean, std = (np.array(g[f"{kind}_curve"][j][k]) for k in ("mean", "std"))
-                (line,) = axes[row, col].plot(x, mean, label=f"{key} ({g['finished']} seeds)")
-                axes[row, col].fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    for row, kind in enumerate(("test error (greedy)", "training error (epsilon-greedy)")):
-        for col, j in enumerate(JOINTS):
-            ax = axes[row, col]
-            ax.axhline(1.0, color="grey", lw=0.8, ls=":")
-            ax.set_yscale("log")
-            ax.set_title(f"{j}: {kind}")
-            ax.set_xlabel("episodes")
-    axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "training.png", dpi=90)
-    plt.close(fig)
-    row = lambda tag, cells: "<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>"  # noqa: E731
-    body = "".join("<table border=1>" + row("th", header) + "".join(row("td", r) for r in rows) + "</table>"
-                   for header, rows in tables(summary))
-    (out / "index.html").write_text(
-        "<!doctype html><html><head><meta charset='utf-8'><title>aec_dist sweep</title></head><body>"
-        f"<h1>Sweep {html.escape(summary['sweep_dir'])}</h1><figure><img src='training.png' width='100%'>"
-        "<figcaption>Mean (line) and standard deviation (band) over seeds; dotted: 1 (sub-pixel).</figcaption>"
-        f"</figure>{body}</body></html>\n")
-
-
 def main(argv: list[str] | None = None) -> int:
     fields = [f.name for f in dataclasses.fields(Config) if f.name not in PER_TRIAL]
     parser = build_parser("python -m aec_dist.sweep", __doc__.strip().splitlines()[0], fields)
@@ -448,21 +294,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         sweep_dir, spec = _spec(args, parser, argv if argv is not None else sys.argv[1:])
-    except (SweepError, ConfigError, StimulusError, CheckpointError, launch.LaunchError, PrecisionError) as e:
+    except (SweepError, ConfigError, StimulusError, CheckpointError, LaunchError, PrecisionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     base = Config.from_dict(spec["base"])
     try:
         how, dashboard = launch.connect(base.address)
-    except launch.LaunchError as e:
+    except LaunchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     import ray
 
     try:
         try:  # the trials' learner device, resolved here: their reservations hold the GPU
-            base = launch.with_learner_device(base)
-        except launch.LaunchError as e:
+            base = with_learner_device(base)
+        except LaunchError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         spec = {**spec, "base": base.persistable()}

@@ -21,24 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from aec_dist.config import Config, build_parser, config_from_args
+from aec_dist.interfaces import CURVE_BLOCK
 from aec_dist.learner.trainer import Trainer
 from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import JsonlLogger, read_jsonl
+from aec_dist.report.curves import first_staying_below
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS, machine
 
 OUT = RESULTS / "learning"
-
-
-def first_staying_below(episodes: list[int], values: list[float], threshold: float = 1.0) -> int | None:
-    """The first evaluated episode from which every later test error is below threshold."""
-    result = None
-    for e, v in zip(episodes, values):
-        if v < threshold:
-            result = e if result is None else result
-        else:
-            result = None
-    return result
 
 
 def summarise(log: Path) -> dict:
@@ -48,9 +39,8 @@ def summarise(log: Path) -> dict:
     curve = {"episode": [r["step"] for r in tests]}
     for j in JOINTS:
         curve[j] = [r[f"errors/test_{j}"] for r in tests]
-    every = 50  # training numbers: mean over blocks of 50 episodes
     keys = [k for k in train[0] if k.startswith(("errors/", "losses/", "rewards/"))] if train else []
-    blocks = [train[i:i + every] for i in range(0, len(train), every)]
+    blocks = [train[i:i + CURVE_BLOCK] for i in range(0, len(train), CURVE_BLOCK)]  # training numbers: block means
     train_curve = {"episode": [b[-1]["step"] for b in blocks]}
     for k in keys:
         train_curve[k] = [float(np.mean([r[k] for r in b])) for b in blocks]

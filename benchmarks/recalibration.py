@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from aec_dist.config import Config
-from aec_dist.evaluate import recovery
+from aec_dist.report.curves import recovery
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS, machine
 

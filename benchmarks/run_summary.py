@@ -31,15 +31,19 @@ CYCLE_PARTS = {"simulator": "perf/sim_s", "acting": "perf/act_s", "gradient": "p
 worker process's CPU time for the whole cycle (fetch, episode, gradient, the push's serialisation)."""
 
 
-def where_time_went(applied: list[dict], tests: list[dict], wall_s: float) -> dict:
-    """The medians of the workers' cycle records (ms) and the evaluations' count, mean
-    seconds and the share of the run's wall time during which one was running."""
-    evals = [t["perf/eval_s"] for t in tests if "perf/eval_s" in t]
+def where_time_went(applied: list[dict], tests: list[dict], wall_s: float, large: list[dict] | None = None) -> dict:
+    """The medians of the workers' cycle records (ms) and, for the periodic tests and the
+    large ones (each on an evaluator of its own), their count, mean seconds and the share
+    of the run's wall time during which one was running (the final tests, after training,
+    are not in the run's wall time)."""
     cycle = {name: 1e3 * float(np.median([r[key] for r in applied if key in r]))
              for name, key in CYCLE_PARTS.items() if any(key in r for r in applied)}
-    return {"cycle_ms_median": cycle,
-            "evaluations": {"count": len(evals), "mean_s": float(np.mean(evals)) if evals else None,
-                            "running_share_of_wall": sum(evals) / wall_s}}
+    out: dict = {"cycle_ms_median": cycle}
+    for name, records in (("evaluations", tests), ("large_tests", large or [])):
+        evals = [t["perf/eval_s"] for t in records if "perf/eval_s" in t]
+        out[name] = {"count": len(evals), "mean_s": float(np.mean(evals)) if evals else None,
+                     "running_share_of_wall": sum(evals) / wall_s}
+    return out
 
 
 def main() -> None:
@@ -50,7 +54,11 @@ def main() -> None:
     log = args.run_dir / "metrics.jsonl"
     records = list(read_jsonl(log))
     applied = [r for r in records if r.get("applied")]
+    end = applied[-1]["time"]
     tests = [r for r in records if "errors/test_pan" in r]
+    # the tests that ran while it trained (the final ones come after: not in its wall time)
+    in_run = [r for r in tests if r["time"] <= end + 1]
+    large = [r for r in records if "errors/large_test_pan" in r and r["time"] <= end + 1]
     run = json.loads((args.run_dir / "run.json").read_text())
     start = run["started"]
     summary = summarise(log)
@@ -59,7 +67,6 @@ def main() -> None:
     wall = {t["step"]: time_of_episode.get(t["step"], t["time"]) - start for t in tests}
     below = summary["all_joints_first_staying_below_1"]
     staleness = np.array([r["perf/staleness"] for r in applied])
-    end = applied[-1]["time"]
     result = {
         "machine": machine(), "config": run["config"], "run_dir": str(args.run_dir),
         "episodes": len(applied), "wall_s": end - start, "episodes_per_s": len(applied) / (end - start),
@@ -68,7 +75,7 @@ def main() -> None:
                       "histogram": {int(k): int(v) for k, v in zip(*np.unique(staleness, return_counts=True))}},
         "dropped": {r: sum(1 for x in records if x.get("reason") == r) for r in
                     ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")},
-        **where_time_went(applied, tests, end - start),
+        **where_time_went(applied, in_run, end - start, large),
         "all_joints_below_1_at_wall_s": wall.get(below) if below is not None else None,
         "first_staying_below_1_wall_s": {j: (wall.get(e) if e is not None else None)
                                          for j, e in summary["first_staying_below_1"].items()},
@@ -96,7 +103,8 @@ def main() -> None:
     evals = result["evaluations"]
     print("worker cycle in the run (median ms, wall): "
           + ", ".join(f"{k} {v:.0f}" for k, v in result["cycle_ms_median"].items())
-          + f"; {evals['count']} evaluations, running {evals['running_share_of_wall']:.0%} of the wall time")
+          + f"; {evals['count']} periodic tests, running {evals['running_share_of_wall']:.0%} of the wall time; "
+          f"{result['large_tests']['count']} large tests, {result['large_tests']['running_share_of_wall']:.0%}")
     print("final test error: " + "  ".join(f"{j} {c[j][-1]:.2f}" for j in JOINTS))
     print("first staying below 1 (episode): " + "  ".join(f"{j} {b[j]}" for j in JOINTS) + f"  all {below}"
           + (f" at {result['all_joints_below_1_at_wall_s'] / 60:.1f} min" if below is not None else ""))

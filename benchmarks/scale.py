@@ -58,8 +58,8 @@ class Generator:
         import ray
 
         from aec_dist.learner.networks import AECNet
-        from aec_dist.param_server.server import encode_gradient
         from aec_dist.param_server.shard import shard_spans
+        from aec_dist.param_server.wire import encode_gradient
 
         self.server = ray.get_actor(server_name)
         net = AECNet()
@@ -85,7 +85,7 @@ class Generator:
         import ray
 
         from aec_dist.interfaces import Push
-        from aec_dist.param_server.shard import fetch_weights
+        from aec_dist.param_server.wire import fetch_weights
 
         stats = self.stats[index] = {"pushes": [], "fetches": 0, "latencies": []}
         tag, pending = None, None
@@ -136,7 +136,7 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, sha
         k = min(n, GENERATORS_MAX)
         generators = [generator_class.remote(ps.actor_name(run_id), wire, shards) for _ in range(k)]
         pids = ray.get([g.pid.remote() for g in generators])
-        server_pids = [status["pid"], *(shard["pid"] for shard in status["shards"])]  # the shards' CPU counts too
+        server_pids = [status.server_pid, *(shard["pid"] for shard in status.shards)]  # the shards' CPU counts too
         runs = [g.run.remote(list(range(i, n, k)), cycle_s, WARMUP_S + seconds) for i, g in enumerate(generators)]
         time.sleep(WARMUP_S)
         t1, s1 = time.time(), ray.get(server.status.remote())
@@ -150,10 +150,10 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, sha
         for g in generators:
             ray.kill(g)
     dt = t2 - t1
-    applied = s2["counters"]["updates_applied"] - s1["counters"]["updates_applied"]
-    drops = {k[len("dropped_"):]: s2["counters"][k] - s1["counters"][k] for k in s2["counters"]
-             if k.startswith("dropped_") and s2["counters"][k] - s1["counters"][k]}
-    hist = {int(k): v - s1["staleness"]["histogram"].get(k, 0) for k, v in s2["staleness"]["histogram"].items()}
+    applied = s2.updates_applied - s1.updates_applied
+    drops = {k: s2.updates_dropped[k] - s1.updates_dropped[k] for k in s2.updates_dropped
+             if s2.updates_dropped[k] - s1.updates_dropped[k]}
+    hist = {int(k): v - s1.staleness.histogram.get(k, 0) for k, v in s2.staleness.histogram.items()}
     values = np.repeat(list(hist), [max(0, v) for v in hist.values()]) if hist else np.zeros(1)
     latencies = [lat for v in stats.values() for when, lat in v["latencies"] if t1 <= when <= t2]
     pushes = sum(sum(t1 <= t <= t2 for t in v["pushes"]) for v in stats.values())
@@ -167,7 +167,7 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, sha
         "applied_fraction": applied / handled if handled else 0.0,
         "rate_fraction": applied / dt / (n / cycle_s),
         "dropped": drops, "staleness_mean": float(values.mean()), "staleness_p99": float(np.percentile(values, 99)),
-        "staleness_bound": s2["staleness"]["bound"],
+        "staleness_bound": s2.staleness.bound,
         "push_latency_ms_p50": float(np.percentile(latencies, 50) * 1e3) if latencies else None,
         "push_latency_ms_p99": float(np.percentile(latencies, 99) * 1e3) if latencies else None,
         "server_cpu_cores": (c2[0] - c1[0]) / dt, "generator_cpu_cores": (c2[1] - c1[1]) / dt,
@@ -183,7 +183,7 @@ def wire_numerics(repeat: int = 3) -> dict:
     relative L2 difference and cosine to the fp32 one, for the autoencoders and critics."""
     from aec_dist.learner.networks import AECNet
     from aec_dist.learner.update import compute_gradients
-    from aec_dist.param_server.server import decode_gradient, encode_gradient
+    from aec_dist.param_server.wire import decode_gradient, encode_gradient
     from benchmarks.learner import batch_of
 
     net, rng = AECNet(), np.random.default_rng(0)

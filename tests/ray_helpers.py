@@ -126,17 +126,27 @@ def descendants(pid: int) -> dict[int, str]:
 
 
 def node_processes(temp_dir: Path) -> set[int]:
-    """The processes of the Ray node started with --temp-dir=temp_dir: those whose command
-    line names it (raylet, GCS, dashboard, log monitor...) and all their descendants (the
-    worker processes, renamed ray::<Actor> by Ray)."""
+    """The processes of the Ray node started with --temp-dir=temp_dir: Ray's own programs
+    (this environment's python or Ray's binaries) whose command line names it (raylet, GCS,
+    dashboard, log monitor...), and all their descendants (the worker processes, renamed
+    ray::<Actor> by Ray). Anyone else's process that merely names the folder (a `tail -f` of
+    its logs) is not one of them."""
     procs = _processes()
-    found = {pid for pid, (_, cmd) in procs.items() if str(temp_dir) in cmd and pid != os.getpid()}
+    ray_programs = (sys.prefix, sys.executable, os.path.dirname(ray_package()))
+    found = {pid for pid, (_, cmd) in procs.items() if str(temp_dir) in cmd and pid != os.getpid()
+             and cmd.split(" ", 1)[0].startswith(ray_programs)}
     grew = True
     while grew:
         children = {pid for pid, (ppid, _) in procs.items() if ppid in found} - found
         found |= children
         grew = bool(children)
     return found
+
+
+def ray_package() -> str:
+    import ray
+
+    return os.path.dirname(ray.__file__)
 
 
 def stop_node(temp_dir: Path, grace_s: float = 2.0, sig: int = signal.SIGTERM) -> None:
@@ -192,6 +202,31 @@ def launch(args: list[str], cwd: Path, timeout: float = 300, embedded: bool = Tr
 def start_launch(args: list[str], cwd: Path, embedded: bool = True) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "aec_dist.launch", *_own_ray(args, embedded)], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+class Output:
+    """A started launch's output (stdout and stderr), read as it comes by a thread: a test can
+    wait for a line while the launch runs, and have the whole text when it has ended."""
+
+    def __init__(self, proc: subprocess.Popen):
+        import threading
+
+        self.proc, self.lines = proc, []
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    def wait(self, timeout: float) -> str:
+        """The whole output, once the launch has exited (within timeout)."""
+        self.proc.wait(timeout=timeout)
+        self._thread.join(timeout=10)
+        return self.text()
 
 
 def wait_for(predicate, timeout: float, interval: float = 0.5, what: str = "condition"):

@@ -25,3 +25,32 @@ def test_where_a_runs_time_went():
     out = where_time_went(applied, tests, wall_s=120.0)
     assert out["cycle_ms_median"] == pytest.approx({"simulator": 60.0, "gradient": 200.0, "cycle, CPU time": 200.0})
     assert out["evaluations"] == {"count": 2, "mean_s": 15.0, "running_share_of_wall": 0.25}
+
+
+def test_bursts_are_runs_of_blocks_above_twice_their_running_median():
+    from benchmarks.steady import BLOCK, bursts
+
+    loss = [1.0] * (30 * BLOCK)
+    loss[25 * BLOCK:27 * BLOCK] = [3.0] * (2 * BLOCK)  # two blocks at 3x: one burst
+    loss[28 * BLOCK] = 1.0 + 1.5 * BLOCK  # one block at 2.5x, after one quiet block: a second burst
+    applied = [{"step": i + 1, "losses/ae_magno": v, "episode/max_slip": 2.0} for i, v in enumerate(loss)]
+    found = bursts(applied)
+    assert [(b["start"], b["end"]) for b in found] == [(25 * BLOCK + 1, 27 * BLOCK), (28 * BLOCK + 1, 29 * BLOCK)]
+    assert found[0]["max_ratio"] == pytest.approx(3.0) and found[1]["max_ratio"] == pytest.approx(2.5)
+
+
+def test_the_noise_floor_of_a_many_stimulus_test():
+    import numpy as np
+
+    from aec_dist.learner.evaluation import PAPER_STARTS
+    from benchmarks.noise_floor import floor
+
+    rng = np.random.default_rng(0)
+    final = {j: np.abs(rng.normal(size=(16, 100))) * rng.uniform(0.5, 1.5, size=100) for j in ("pan", "tilt", "vergence")}
+    out = floor(final, PAPER_STARTS, subset=20)
+    per_stimulus = final["pan"].mean(axis=0)
+    # a 20-of-100 mean without replacement: sd = sd(stimuli) / sqrt(20) * sqrt((100 - 20) / (100 - 1))
+    expected = per_stimulus.std(ddof=1) / np.sqrt(20) * np.sqrt(80 / 99)
+    assert out["pan"]["sd_of_20_stimulus_mean"] == pytest.approx(expected, rel=0.1)
+    assert out["pan"]["sd_of_mean"] == pytest.approx(per_stimulus.std(ddof=1) / 10, rel=0.15)
+    assert out["pan"]["mean"] == pytest.approx(final["pan"].mean())

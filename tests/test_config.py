@@ -5,16 +5,7 @@ import json
 
 import pytest
 
-from aec_dist.config import (
-    Config,
-    ConfigError,
-    build_parser,
-    check_staleness_bound,
-    config_from_args,
-    field_docs,
-    staleness_bound,
-    staleness_warning,
-)
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs
 
 
 def parse(argv):
@@ -100,30 +91,42 @@ def test_console_scripts_run_the_entry_points(script, words):
     assert out.returncode == 0 and all(w in out.stdout for w in words), out.stdout + out.stderr
 
 
-def test_the_default_staleness_bound_follows_the_workers():
-    assert [staleness_bound(Config(workers=n).max_staleness, n) for n in (1, 2, 12, 64)] == [11, 14, 44, 200]
-    assert staleness_bound(5, 64) == 5  # an explicit bound is kept
-
-
-@pytest.mark.parametrize("workers, bound, refused", [(2, 0, True), (12, 8, True), (12, 11, False), (1, 0, False)])
-def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
-    config = Config(workers=workers, max_staleness=bound)  # a checkpoint's config stays readable
-    if refused:  # the launch refuses it (launch.check_inputs)
-        with pytest.raises(ConfigError, match="would drop most gradients"):
-            check_staleness_bound(config.max_staleness, config.workers)
-    else:
-        check_staleness_bound(config.max_staleness, config.workers)
-    check_staleness_bound(bound, workers, "learner")  # in learner mode nothing is stale: any bound is fine
-    with pytest.raises(ConfigError, match="max_staleness must be >= 0, or -1"):
-        Config(max_staleness=-2)
-
-
-def test_a_bound_below_twice_the_workers_warns():
-    assert "expect some gradients dropped as stale" in staleness_warning(10, 12)
-    assert staleness_warning(-1, 12) == staleness_warning(24, 12) == staleness_warning(0, 1) == ""
-
-
 def test_a_learner_device_outside_learner_mode_is_refused():
     with pytest.raises(ConfigError, match="learner_device 'cuda' is for --mode learner"):
         Config(learner_device="cuda")
     assert Config(mode="learner", learner_device="cuda").learner_device == "cuda"
+
+
+@pytest.mark.parametrize("values,message", [
+    ({"ema_decay": 1.0}, "ema_decay must be in"),
+    ({"ema_decay": -0.1}, "ema_decay must be in"),
+    ({"lr_schedule": "cosine", "episodes": 0}, "decays over --episodes"),
+    ({"lr_final": 1.5}, "lr_final must be in"),
+    ({"lr_final": 0.0}, "lr_final must be > 0"),
+    ({"huber_delta": 0.0}, "huber_delta must be > 0"),
+    ({"critic_clip": -1.0}, "critic_clip must be >= 0"),
+    ({"eval_large_stimuli": 10}, "eval_large_stimuli"),
+    ({"cpus_per_worker": 1.5}, "cpus_per_worker must be in"),
+    ({"cpus_per_worker": 0.00001}, "cpus_per_worker must be in"),
+    ({"episodes_per_texture": 0}, "episodes_per_texture must be > 0"),
+])
+def test_the_steadiness_and_replay_fields_are_checked(values, message):
+    with pytest.raises(ConfigError, match=message):
+        Config(**values)
+
+
+def test_fractional_workers_ask_for_what_fits():
+    from aec_dist.config import worker_cpus
+
+    assert worker_cpus(1 / 6) == 0.1666 and 12 * worker_cpus(1 / 6) <= 2  # the paper's 12 workers on 2 cores
+    assert worker_cpus(1.0) == 1.0 and worker_cpus(0.5) == 0.5
+
+
+def test_the_configuration_page_is_generated_from_the_current_dataclass():
+    from pathlib import Path
+
+    from aec_dist.config import markdown
+
+    page = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+    assert page.read_text() == markdown(), "docs/configuration.md is stale: python -m aec_dist.config > " \
+                                           "docs/configuration.md"

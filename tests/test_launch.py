@@ -6,12 +6,15 @@ import re
 import numpy as np
 import pytest
 
-from aec_dist.config import Config, staleness_bound
+from aec_dist.config import Config
 from aec_dist.launch import LaunchError, with_learner_device
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
+from aec_dist.param_server.policy import staleness_bound
 from tests.ray_helpers import launch, tiny
+
+pytestmark = pytest.mark.ray
 
 
 def test_embedded_run_to_completion(tmp_path):
@@ -20,7 +23,9 @@ def test_embedded_run_to_completion(tmp_path):
                  cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "started an embedded local Ray" in out.stdout
-    assert "final test error: pan" in out.stdout
+    # the final test is the large one, with its interval (one stimulus x the paper's 16 starts here)
+    assert re.search(r"^final test error \(large test: 1 stimuli x 16 starts, raw weights; 90 % interval\): pan "
+                     r"\d+\.\d+ \[\d+\.\d\d, \d+\.\d\d\]", out.stdout, re.M), out.stdout
     # quiet: nothing from gRPC's C core, no deprecation warnings; progress with elapsed time and ETA
     combined = out.stdout + out.stderr
     assert "fork_posix" not in combined and "Warning" not in combined, combined
@@ -36,6 +41,9 @@ def test_embedded_run_to_completion(tmp_path):
     assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
     tests = [r for r in records if "errors/test_vergence" in r]
     assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
+    large = [r for r in records if "errors/large_test_vergence" in r]
+    assert [r["step"] for r in large] == [24] and large[0]["eval/large"] == 1  # the final large test
+    assert all(0 <= r["errors/test_pan_ci_lo"] <= r["errors/test_pan"] <= r["errors/test_pan_ci_hi"] for r in tests)
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["config"]["workers"] == 2
     # TensorBoard: a view of the same numbers, tags grouped by prefix
@@ -45,7 +53,7 @@ def test_embedded_run_to_completion(tmp_path):
     events.Reload()
     tags = set(events.Tags()["scalars"])
     assert {"losses/ae_parvo", "errors/train_pan", "errors/test_vergence", "perf/staleness"} <= tags
-    assert {t.split("/")[0] for t in tags} <= {"losses", "errors", "rewards", "perf", "eval"}
+    assert {t.split("/")[0] for t in tags} <= {"losses", "errors", "rewards", "perf", "eval", "grads", "episode"}
 
 
 def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(tmp_path, bystander_cluster):
@@ -130,7 +138,7 @@ def test_a_learner_mode_run_learns(tmp_path):
 
     out = launch(["--workers", "1", "--mode", "learner", "--episodes", "200", "--eval-every", "0", "--eval-stimuli",
                   "4", "--eval-large-stimuli", "4", "--seed", "1", "--no-tensorboard", "--run-dir", "run"],
-                 cwd=tmp_path, timeout=400)
+                 cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
     assert "updates on cpu " in out.stdout  # no GPU here: --learner-device auto resolves to the CPU

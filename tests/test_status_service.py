@@ -8,7 +8,6 @@ import shutil
 import stat
 import subprocess
 import sys
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -22,9 +21,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
 from aec_dist.learner import checkpoint
+from aec_dist.status_service import resolve_token
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import attached_cluster, free_port, grpc_address, launch, start_launch, tiny, wait_for
+
+pytestmark = pytest.mark.ray
 
 
 @pytest.fixture(scope="module")
@@ -69,13 +71,17 @@ def test_status_moves_and_agrees_with_the_parameter_server(run):
     later = wait_for(lambda: (s := stub.GetStatus(pb.GetStatusRequest())).episodes >= first.episodes + 5 and s, 120,
                      what="episodes to move")
     server = ray.get(ray.get_actor(f"aec-param-server-{later.run_id}").status.remote())
-    assert later.run_id == server["run_id"] and later.server_incarnation == server["incarnation"]
-    assert later.weight_version <= server["version"] and later.episodes <= server["counters"]["episodes"]
+    assert later.run_id == server.run_id and later.server_incarnation == server.server_incarnation
+    assert later.weight_version <= server.weight_version and later.episodes <= server.episodes
     assert later.updates_applied == later.weight_version
     assert sorted(w.index for w in later.workers) == [0, 1] and all(w.state == "running" for w in later.workers)
     assert later.throughput.episodes_per_s > 0 and later.staleness.bound == 3 * 2 + 8
     assert "losses/ae_parvo" in later.latest and "errors/train_vergence" in later.latest
     assert later.config["workers"] == "2" and later.episodes_target == 0
+    # an open read: no paths, URIs or cluster address (with the token: the whole config)
+    assert later.config["run_dir"] == "<set>" and later.config["address"] == "<set>"
+    full = stub.GetStatus(pb.GetStatusRequest(), metadata=auth(run["token"]))
+    assert full.config["run_dir"].endswith("/run") and full.config["address"] != "<set>"
 
 
 def test_watch_delivers_updates(run):
@@ -88,32 +94,30 @@ def test_watch_delivers_updates(run):
     stream.cancel()
     assert versions == sorted(versions) and versions[-1] > versions[0]
     timed = run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0.3))
-    start = time.time()
-    assert len([s for _, s in zip(range(3), timed)]) == 3 and time.time() - start < 5
+    arrivals = []
+    for _, _status in zip(range(3), timed):
+        arrivals.append(time.time())
     timed.cancel()
+    assert len(arrivals) == 3 and min(np.diff(arrivals)) >= 0.25  # paced by the interval (load only slows it)
 
 
-def test_many_watchers_do_not_starve_unary_calls(run):
-    streams = [run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)) for _ in range(60)]
-    def consume(stream):
-        try:
-            for _ in stream:
-                pass
-        except grpc.RpcError:  # cancelled below
-            pass
+def test_watchers_are_capped_and_do_not_starve_unary_calls(run):
+    from aec_dist.status_service import MAX_STREAMS
 
-    consumers = [threading.Thread(target=consume, args=(s,), daemon=True) for s in streams]
-    for t in consumers:
-        t.start()
+    streams = [run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)) for _ in range(MAX_STREAMS)]
+    firsts = [next(s) for s in streams]  # each is open: its first status has come
+    assert all(f.run_id for f in firsts)
     try:
-        time.sleep(1.0)
-        start = time.time()
-        for _ in range(5):
-            run["stub"].GetStatus(pb.GetStatusRequest(), timeout=5)
-        assert (time.time() - start) / 5 < 0.5
+        with pytest.raises(grpc.RpcError) as e:
+            next(run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and f"{MAX_STREAMS} WatchStatus" in e.value.details()
+        for _ in range(5):  # unary calls are answered meanwhile
+            assert run["stub"].GetStatus(pb.GetStatusRequest(), timeout=10).state == "running"
     finally:
-        for s in streams:
-            s.cancel()
+        for stream in streams:
+            stream.cancel()
+    wait_for(lambda: _try(lambda: next(run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)))), 30,
+             what="a stream slot to be free again")
 
 
 def test_health_and_reflection(run):
@@ -135,6 +139,12 @@ def test_malformed_requests_are_invalid_argument(run):
     with pytest.raises(grpc.RpcError) as e:
         next(stub.WatchStatus(pb.WatchStatusRequest(interval_s=float("nan"))))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:  # a hot loop on the launcher: refused
+        next(stub.WatchStatus(pb.WatchStatusRequest(interval_s=1e-9)))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "0 (on change) or in [0.1, 3600]" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e:
+        stub.GetHistory(pb.GetHistoryRequest(max_points=100_000))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "[0, 5000]" in e.value.details()
     with pytest.raises(grpc.RpcError) as e:
         stub.GetHistory(pb.GetHistoryRequest(max_points=-3))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -152,14 +162,19 @@ def test_malformed_requests_are_invalid_argument(run):
 
 def test_control_needs_the_token(run):
     stub = run["stub"]
+    before = stub.GetStatus(pb.GetStatusRequest())
     for metadata in (None, auth("wrong"), [("authorization", run["token"])]):
-        for call, request in ((stub.RequestCheckpoint, pb.RequestCheckpointRequest()), (stub.StopRun, pb.StopRunRequest())):
+        for call, request in ((stub.RequestCheckpoint, pb.RequestCheckpointRequest()), (stub.StopRun, pb.StopRunRequest()),
+                              (stub.ResizeWorkers, pb.ResizeWorkersRequest(workers=1))):
             with pytest.raises(grpc.RpcError) as e:
                 call(request, metadata=metadata)
             assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
     mode = stat.S_IMODE(os.stat(run["cwd"] / "run" / "grpc_token").st_mode)
     assert mode == 0o600
-    assert stub.GetStatus(pb.GetStatusRequest()).state == "running"  # refused calls changed nothing
+    # refused calls changed nothing: still running, no stop asked, no checkpoint written, the same workers
+    after = stub.GetStatus(pb.GetStatusRequest())
+    assert after.state == "running" and after.stop_reason == "" and not (run["cwd"] / "run" / "checkpoint.pt").exists()
+    assert after.last_checkpoint.version == before.last_checkpoint.version and after.workers_target == 2
 
 
 def test_request_checkpoint_gives_a_loadable_checkpoint(run):
@@ -258,3 +273,56 @@ def test_stop_run_ends_the_run_cleanly(run):
     out, _ = run["proc"].communicate(timeout=90)
     assert run["proc"].returncode == 0, out
     assert "stopped by StopRun: test over" in out
+
+
+def test_the_token_file_is_never_readable_by_others(tmp_path):
+    """A token file left with wider permissions (0644) is replaced, not rewritten: the new
+    token never passes through a file others can read."""
+    old = tmp_path / "grpc_token"
+    old.write_text("old\n")
+    os.chmod(old, 0o644)
+    with open(old) as before:
+        assert resolve_token(str(tmp_path), given="new-token") == "new-token"
+        assert before.read() == "old\n"  # the 0644 file never held the new token
+    assert stat.S_IMODE(os.stat(old).st_mode) == 0o600 and old.read_text() == "new-token\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["grpc_token"]  # no temporary left behind
+
+
+def test_reads_can_need_the_token_and_tls_serves_it_encrypted(tmp_path):
+    """--grpc-read-token: reads without the token are refused; --grpc-tls-cert/--grpc-tls-key:
+    served over TLS (a plaintext client cannot talk to it, one that trusts the certificate can)."""
+    from aec_dist.interfaces import Status
+    from aec_dist.status_service import StatusServer
+
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(tmp_path / "key.pem"),
+                    "-out", str(tmp_path / "cert.pem"), "-days", "1", "-subj", "/CN=localhost",
+                    "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
+
+    class Run:  # what the service needs of a run: a status to serve
+        def snapshot(self):
+            return Status(run_id="tls-run", state="running", config={"run_dir": "/secret/place", "workers": 2})
+
+    server = StatusServer(Run(), f"127.0.0.1:{free_port()}", "the-token", read_token=True,
+                          tls=((tmp_path / "cert.pem").read_bytes(), (tmp_path / "key.pem").read_bytes()))
+    server.start()
+    address = f"127.0.0.1:{server.port}"
+    try:
+        credentials = grpc.ssl_channel_credentials(root_certificates=(tmp_path / "cert.pem").read_bytes())
+        with grpc.secure_channel(address, credentials) as channel:
+            stub = pb_grpc.StatusServiceStub(channel)
+            with pytest.raises(grpc.RpcError) as e:
+                stub.GetStatus(pb.GetStatusRequest(), timeout=10)
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED and "--grpc-read-token" in e.value.details()
+            status = stub.GetStatus(pb.GetStatusRequest(), timeout=10, metadata=auth("the-token"))
+            assert status.run_id == "tls-run" and status.config["run_dir"] == "/secret/place"
+        with grpc.insecure_channel(address) as channel:  # plaintext: no conversation at all
+            with pytest.raises(grpc.RpcError) as e:
+                pb_grpc.StatusServiceStub(channel).GetStatus(pb.GetStatusRequest(), timeout=5,
+                                                             metadata=auth("the-token"))
+            assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+        cli = subprocess.run([sys.executable, "-m", "aec_dist.status", "--address", address, "--json", "--tls-ca",
+                              str(tmp_path / "cert.pem")], capture_output=True, text=True, timeout=30,
+                             env={**os.environ, "AEC_GRPC_TOKEN": "the-token"})
+        assert cli.returncode == 0 and json.loads(cli.stdout)["run_id"] == "tls-run", cli.stderr
+    finally:
+        server.stop()

@@ -11,8 +11,11 @@ import pytest
 
 from aec_dist import sweep
 from aec_dist.learner import checkpoint
+from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, group_key
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import EMBEDDED, grpc_status, wait_for
+
+pytestmark = pytest.mark.ray
 
 
 def test_seeds_grid_and_trial_names():
@@ -21,7 +24,7 @@ def test_seeds_grid_and_trial_names():
     names = [t["name"] for t in sweep.trials([1, 2], ["new", "old"], {"stimuli": ["/data/mcgill/"]})]
     assert names == ["reward-new_stimuli-mcgill_seed-1", "reward-new_stimuli-mcgill_seed-2",
                      "reward-old_stimuli-mcgill_seed-1", "reward-old_stimuli-mcgill_seed-2"]
-    assert sweep.group_key({"reward": "new", "stimuli": "x", "seed": 3}) == "reward=new stimuli=x"
+    assert group_key({"reward": "new", "stimuli": "x", "seed": 3}) == "reward=new stimuli=x"
 
 
 @pytest.mark.parametrize("args, message", [
@@ -37,13 +40,13 @@ def test_seeds_grid_and_trial_names():
 def test_bad_input_is_a_clear_error_before_anything_starts(tmp_path, capsys, args, message):
     assert sweep.main(["--sweep-dir", str(tmp_path / "s"), *args]) == 2
     assert message in capsys.readouterr().err
-    assert not (tmp_path / "s" / sweep.SWEEP_FILE).exists()
+    assert not (tmp_path / "s" / SWEEP_FILE).exists()
 
 
 def test_resume_needs_a_sweep_and_nothing_else(tmp_path, capsys):
     assert sweep.main(["--resume", str(tmp_path)]) == 2
     assert "not a sweep directory" in capsys.readouterr().err
-    (tmp_path / sweep.SWEEP_FILE).write_text("{}")
+    (tmp_path / SWEEP_FILE).write_text("{}")
     assert sweep.main(["--resume", str(tmp_path), "--episodes", "5"]) == 2
     assert "drop --episodes" in capsys.readouterr().err
     assert sweep.main(["--sweep-dir", str(tmp_path)]) == 2  # a new sweep never overwrites one
@@ -64,7 +67,8 @@ def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path
     try:
         wait_for(lambda: (second / checkpoint.FILE_NAME).is_file() or proc.poll() is not None, 240,
                  what="the second trial's first checkpoint")
-        assert (first / sweep.TRIAL_FILE).is_file()  # one at a time: the first trial has finished
+        assert proc.poll() is None, proc.stdout.read()  # (the sweep did not end early)
+        assert (first / TRIAL_FILE).is_file()  # one at a time: the first trial has finished
         # while it trains, a trial is a normal run: its status answers over gRPC
         address = (second / sweep.GRPC_ADDRESS_FILE).read_text().strip()
         with grpc.insecure_channel(address) as channel:
@@ -76,7 +80,7 @@ def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path
         proc.kill()
     assert proc.returncode == 1, out
     assert "continue with: python -m aec_dist.sweep --resume" in out
-    assert not (second / sweep.TRIAL_FILE).exists(), "the second trial was to be interrupted mid-run"
+    assert not (second / TRIAL_FILE).exists(), "the second trial was to be interrupted mid-run"
     kept = {p: p.stat().st_mtime_ns for p in first.iterdir()}
 
     resumed = subprocess.run([*cmd, "--resume", str(sweep_dir)], cwd=tmp_path, capture_output=True, text=True,

@@ -1,34 +1,37 @@
-"""The launcher's view of its run, without Ray: the run's state under one lock, each
-worker's health (lost, and why; back; restarting in a loop), and when to evaluate.
+"""The launcher's view of its run, without Ray: the run's state under one lock, the
+workers' and the parameter server's health (lost, and why; back; restarting in a loop),
+and when to evaluate.
 
-The launcher feeds these with what it polls (the parameter server's worker table, the
-cluster's live nodes) and acts on what they say; being pure, they are tested alone.
+The launcher feeds these with what it polls (the parameter server's status, the cluster's
+live nodes) and acts on what they say; being pure, they are tested alone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-HEARTBEAT_LOST_S = 60.0
-"""A worker silent for this long is lost (the parameter server's status says so too)."""
+from aec_dist.interfaces import Status, WorkerStatus
+from aec_dist.param_server.workers import HEARTBEAT_LOST_S
 
 
 class CrashLoop(RuntimeError):
-    """A worker restarted too often too fast: the run fails rather than look alive."""
+    """A worker or the parameter server restarted too often too fast: the run fails rather
+    than look alive."""
 
 
 @dataclass
 class WorkerHealth:
     """Events about the workers, one line each, from successive worker tables.
 
-    A worker's table entry (the parameter server's): state ("running", or "lost" after
-    HEARTBEAT_LOST_S of silence), node, pid, restarts, restored_transitions,
-    heartbeat_age_s. A node that died is reported at once, even when Ray restarted the
-    worker elsewhere before this poll saw it (every node a worker ran on is remembered)."""
+    The parameter server's WorkerStatus table: state ("running", or "lost" after
+    HEARTBEAT_LOST_S of silence), node, pid, restarts, restored transitions, heartbeat
+    age. A node that died is reported at once, even when Ray restarted the worker
+    elsewhere before this poll saw it (every node a worker ran on is remembered)."""
 
     crash_loop_restarts: int = 5
     crash_loop_window_s: float = 300.0
@@ -40,7 +43,7 @@ class WorkerHealth:
     _restart_times: dict[int, deque] = field(default_factory=dict)
     _lost: set[int] = field(default_factory=set)
 
-    def update(self, workers: dict[int, dict[str, Any]], alive_nodes: set[str], now: float | None = None
+    def update(self, workers: dict[int, WorkerStatus], alive_nodes: set[str], now: float | None = None
                ) -> list[str]:
         """Annotate `workers` (state, last_loss) and return the new events. Raises
         CrashLoop when a worker restarted crash_loop_restarts times within the window."""
@@ -48,9 +51,9 @@ class WorkerHealth:
         clock = time.strftime("%H:%M:%S", time.localtime(now))
         events = []
         for i, w in sorted(workers.items()):
-            if w.get("state") == "removed":  # by a resize: not a loss
+            if w.state in ("removed", "stopped"):  # by a resize, or the run is over: not a loss
                 continue
-            node = w.get("node", "")
+            node = w.node_id
             seen = self._nodes.setdefault(i, set())
             if node:
                 seen.add(node)
@@ -60,35 +63,66 @@ class WorkerHealth:
                 self._lost.add(i)
                 events.append(f"worker {i} lost: {self.losses[i]}")
             if node and node not in alive_nodes:
-                w["state"] = "lost"
-            silent = w.get("heartbeat_age_s", 0.0) > HEARTBEAT_LOST_S
+                w.state = "lost"
+            silent = w.heartbeat_age_s > HEARTBEAT_LOST_S
             if silent and node in alive_nodes and i not in self._lost:
-                self.losses[i] = f"no heartbeat for {w['heartbeat_age_s']:.0f} s at {clock}"
+                self.losses[i] = f"no heartbeat for {w.heartbeat_age_s:.0f} s at {clock}"
                 self._lost.add(i)
                 events.append(f"worker {i} lost: {self.losses[i]}")
             if silent:
-                w["state"] = "lost"
-            restarts = int(w.get("restarts", 0))
+                w.state = "lost"
+            restarts = int(w.restarts)
             if restarts > self._restarts.get(i, restarts):
                 times = self._restart_times.setdefault(i, deque())
                 times.extend([now] * (restarts - self._restarts[i]))
                 while times and now - times[0] > self.crash_loop_window_s:
                     times.popleft()
                 why = self.losses.get(i, "its process died")
-                events.append(f"worker {i} back (restart {restarts}, pid {w.get('pid')}): lost its episode in "
-                              f"flight; replay buffer restored from the server ({w.get('restored_transitions', 0)} "
-                              f"transitions)")
+                events.append(f"worker {i} back (restart {restarts}, pid {w.pid}): lost its episode in flight; "
+                              f"replay buffer restored from the server ({w.restored_transitions} transitions)")
                 self._lost.discard(i)
                 if len(times) >= self.crash_loop_restarts:
                     raise CrashLoop(f"worker {i} restarted {len(times)} times in {self.crash_loop_window_s:.0f} s "
                                     f"(last lost: {why})")
-            elif i in self._lost and w.get("state") == "running" and not silent and node in alive_nodes:
+            elif i in self._lost and w.state == "running" and not silent and node in alive_nodes:
                 events.append(f"worker {i} back on node {node[:12]}")
                 self._lost.discard(i)
             self._restarts[i] = restarts
             if i in self.losses:
-                w["last_loss"] = self.losses[i]
+                w.last_loss = self.losses[i]
         return events
+
+
+@dataclass
+class ServerHealth:
+    """The parameter server's restarts, from successive statuses: one line per restart (from
+    which checkpoint, what was lost), and CrashLoop when it restarts crash_loop_restarts
+    times within the window (an OOM kill on a starved node repeats forever otherwise)."""
+
+    crash_loop_restarts: int = 5
+    crash_loop_window_s: float = 300.0
+    _last: Status | None = None
+    _times: deque = field(default_factory=deque)
+
+    def update(self, status: Status, now: float | None = None) -> list[str]:
+        now = time.time() if now is None else now
+        last, self._last = self._last, status
+        if last is None or status.server_incarnation == last.server_incarnation:
+            return []
+        self._times.append(now)
+        while self._times and now - self._times[0] > self.crash_loop_window_s:
+            self._times.popleft()
+        source = (f"from the checkpoint at version {status.weight_version}" if status.restored_from
+                  else "from version 0 (no checkpoint written yet)")
+        lost = max(0, last.weight_version - status.weight_version)
+        dropped = status.updates_dropped.get("restart", 0) - last.updates_dropped.get("restart", 0)
+        line = (f"parameter server restarted (restart {status.server_restarts}, pid {status.server_pid}) {source}: "
+                f"{lost} updates lost since, {max(0, dropped)} pushes dropped (computed on the lost weights)"
+                + (f"; its log had lost the last {status.log_gap} episodes" if status.log_gap else ""))
+        if len(self._times) >= self.crash_loop_restarts:
+            raise CrashLoop(f"the parameter server restarted {len(self._times)} times in "
+                            f"{self.crash_loop_window_s:.0f} s (last: {line})")
+        return [line]
 
 
 class EvalSchedule:
@@ -115,12 +149,15 @@ class RunState:
 
     STATES = ("starting", "running", "stopping", "done", "stopped", "failed")
 
-    def __init__(self):
+    def __init__(self, run_id: str = "", config: dict[str, Any] | None = None):
         self._lock = threading.Lock()
+        self.run_id, self.config = run_id, config or {}
+        """config: the run's persistable fields (Config.persistable: never the token)."""
         self.state = "starting"
         self.stop_reason = ""
         self.error = ""
-        self.status: dict[str, Any] = {}
+        self.status = Status()
+        """The parameter server's latest status."""
         self.status_time = 0.0
         self.final_test: dict | None = None
         """The final large test (the run's result); final_periodic_test the curve's last point."""
@@ -141,7 +178,8 @@ class RunState:
             self.stop_reason = reason
             return True
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> Status:
+        """The run's status as the gRPC service serves it: the server's, with the run's own state."""
         with self._lock:
-            return {**self.status, "run_state": self.state, "status_time": self.status_time,
-                    "stop_reason": self.stop_reason, "final_test": self.final_test, "error": self.error}
+            return dataclasses.replace(self.status, run_id=self.run_id, state=self.state, config=dict(self.config),
+                                       stop_reason=self.stop_reason, error=self.error, updated_at=self.status_time)

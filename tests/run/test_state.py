@@ -2,26 +2,25 @@
 
 import pytest
 
-from aec_dist.run_state import HEARTBEAT_LOST_S, CrashLoop, EvalSchedule, RunState, WorkerHealth
+from aec_dist.interfaces import Status, WorkerStatus
+from aec_dist.run.state import HEARTBEAT_LOST_S, CrashLoop, EvalSchedule, RunState, ServerHealth, WorkerHealth
 
 
 def table(workers):
-    """A worker table as the parameter server's status gives it: index -> fields."""
-    return {i: {"state": "running", "node": "n1", "pid": 100 + i, "restarts": 0, "heartbeat_age_s": 0.5,
-                "restored_transitions": 0, **w} for i, w in workers.items()}
+    """A worker table as the parameter server's status gives it: index -> WorkerStatus."""
+    return {i: WorkerStatus(**{"index": i, "state": "running", "node_id": "n1", "pid": 100 + i, "restarts": 0,
+                               "heartbeat_age_s": 0.5, **w}) for i, w in workers.items()}
 
 
 def test_a_dead_node_is_reported_once_even_after_its_worker_moved():
     health = WorkerHealth()
-    assert health.update(table({0: {}}) | {1: {"node": "n2", "state": "running", "restarts": 0}},
-                         {"n1", "n2"}, now=0) == []
+    assert health.update(table({0: {}, 1: {"node_id": "n2"}}), {"n1", "n2"}, now=0) == []
     # n2 died and Ray already restarted worker 1 on n1 before this poll
-    workers = table({0: {}}) | {1: {"node": "n1", "pid": 7, "restarts": 1, "state": "running",
-                                       "restored_transitions": 90}}
+    workers = table({0: {}, 1: {"pid": 7, "restarts": 1, "restored_transitions": 90}})
     events = health.update(workers, {"n1"}, now=10)
     assert events[0].startswith("worker 1 lost: its node n2 died at")
     assert events[1].startswith("worker 1 back (restart 1, pid 7)") and "90 transitions" in events[1]
-    assert workers[1]["last_loss"].startswith("its node n2 died")
+    assert workers[1].last_loss.startswith("its node n2 died")
     assert health.update(workers, {"n1"}, now=20) == []  # said once
 
 
@@ -31,7 +30,7 @@ def test_a_silent_worker_is_lost_then_back():
     silent = table({0: {"heartbeat_age_s": HEARTBEAT_LOST_S + 1}})
     events = health.update(silent, {"n1"}, now=70)
     assert events == [f"worker 0 lost: no heartbeat for {HEARTBEAT_LOST_S + 1:.0f} s at " + events[0][-8:]]
-    assert silent[0]["state"] == "lost"
+    assert silent[0].state == "lost"
     assert health.update(silent, {"n1"}, now=80) == []
     assert health.update(table({0: {}}), {"n1"}, now=90) == ["worker 0 back on node n1"]
 
@@ -60,8 +59,53 @@ def test_evaluations_fall_due_one_at_a_time():
 def test_run_state_keeps_the_first_stop_reason_and_checks_states():
     run = RunState()
     assert run.request_stop("SIGINT") and not run.request_stop("StopRun")
-    run.set(state="running", status={"version": 3})
+    run.set(state="running", status=Status(weight_version=3, state="running"))
     snap = run.snapshot()
-    assert snap["run_state"] == "running" and snap["stop_reason"] == "SIGINT" and snap["version"] == 3
+    assert snap.state == "running" and snap.stop_reason == "SIGINT" and snap.weight_version == 3
     with pytest.raises(ValueError):
         run.set(state="sleeping")
+
+
+def test_a_server_restart_is_one_line_and_a_restart_loop_fails_the_run():
+    health = ServerHealth(crash_loop_restarts=3, crash_loop_window_s=60)
+    first = Status(server_incarnation="a", weight_version=520, updates_dropped={"restart": 0})
+    assert health.update(first, now=0) == []
+    back = Status(server_incarnation="b", weight_version=500, server_restarts=1, server_pid=77,
+                  restored_from="/runs/x/checkpoint.pt", updates_dropped={"restart": 2})
+    assert health.update(back, now=10) == [
+        "parameter server restarted (restart 1, pid 77) from the checkpoint at version 500: 20 updates lost since, "
+        "2 pushes dropped (computed on the lost weights)"]
+    assert health.update(back, now=11) == []  # said once
+    health.update(Status(server_incarnation="c", weight_version=500, server_restarts=2), now=20)
+    with pytest.raises(CrashLoop, match="the parameter server restarted 3 times in 60 s"):
+        health.update(Status(server_incarnation="d", weight_version=500, server_restarts=3), now=30)
+
+
+def test_a_learner_mode_size_the_node_cannot_hold_is_refused():
+    from aec_dist.config import Config, ConfigError
+    from aec_dist.run.launcher import check_learner_memory
+
+    config = Config(mode="learner")
+    check_learner_memory(config, 2, available_bytes=8 * 2**30)  # ~0.2 GB of mirrors: fine
+    with pytest.raises(ConfigError, match=r"keeps 9\.3 GiB of replay buffers .* more than half of its 8\.0 GiB"):
+        check_learner_memory(config, 100, available_bytes=8 * 2**30)
+    check_learner_memory(Config(), 100, available_bytes=8 * 2**30)  # gradients mode keeps no patches: not refused
+
+
+def test_a_resize_is_refused_until_the_run_trains():
+    from aec_dist.config import Config
+    from aec_dist.run.launcher import Launcher, ResizeError
+
+    launcher = Launcher(Config())  # a resize while it starts could give two workers one index
+    with pytest.raises(ResizeError, match="not training \\(it is starting\\)"):
+        launcher.resize(3)
+
+
+def test_a_removed_worker_that_restarts_stays_removed():
+    from aec_dist.param_server.workers import WorkerTable
+
+    table = WorkerTable()
+    table.register(1, "n1", 100, 0, 0)
+    table.remove([1])
+    table.register(1, "n1", 101, 0, 0)  # Ray restarted it before its removal finished
+    assert table.view(0.0)[1].state == "removed" and table.view(0.0)[1].restarts == 1

@@ -1,0 +1,65 @@
+"""A run's tests, driver side: two evaluators (the periodic tests of the curve, and the large
+ones, each on its own actor so a long large test never delays the curve), their schedules,
+the test in flight of each, and the final tests side by side."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from aec_dist.config import Config
+from aec_dist.run.state import EvalSchedule
+
+KINDS = ("periodic", "large")
+
+
+def final_eval_timeout(config: Config) -> float:
+    """How long the final tests may take before the run gives up on them (the checkpoint is
+    written first): generous, ~30 s per stimulus and weight set tested (a large test of 100
+    stimuli takes ~11 min on a slow 2-core machine, ~4 with native bf16 and faster renders)."""
+    weight_sets = 2 if config.ema_decay and config.eval_raw else 1
+    return 600.0 + 30.0 * config.eval_large_stimuli * weight_sets
+
+
+class Evaluations:
+    def __init__(self, config: Config, server_name: str, run_id: str, node_id: str, episodes: int):
+        from aec_dist.actors import evaluator
+
+        self.config = config
+        self.actors = {kind: evaluator.create(config, server_name, run_id, node_id, kind) for kind in KINDS}
+        self.schedules = {"periodic": EvalSchedule(config.eval_every, episodes),
+                          "large": EvalSchedule(config.eval_large_every, episodes)}
+        self.pending: dict[str, Any] = dict.fromkeys(KINDS)
+
+    def poll(self, episodes: int, training: bool) -> None:
+        """Collect a finished test (re-raising its error), start each kind's when it is due."""
+        import ray
+
+        for kind, schedule in self.schedules.items():
+            pending = self.pending[kind]
+            if pending is not None and ray.wait([pending], timeout=0)[0]:
+                ray.get(pending)
+                pending = self.pending[kind] = None
+            if training and schedule.due(episodes, running=pending is not None):
+                self.pending[kind] = self.actors[kind].evaluate.remote(large=kind == "large")
+
+    def final(self, evaluate: bool, wait_s: float) -> dict[str, dict] | None:
+        """After training: let the tests in flight end (wait_s if not evaluating), then, to
+        evaluate, the last periodic test and the large one side by side ({kind: result};
+        raises RayError or TimeoutError if they fail)."""
+        import ray
+
+        timeout = final_eval_timeout(self.config)
+        pending = [ref for ref in self.pending.values() if ref is not None]
+        if pending:
+            ray.wait(pending, num_returns=len(pending), timeout=timeout if evaluate else wait_s)
+        if not evaluate:
+            return None
+        finals = {kind: actor.evaluate.remote(large=kind == "large") for kind, actor in self.actors.items()}
+        return {kind: ray.get(ref, timeout=timeout) for kind, ref in finals.items()}
+
+    def shutdown(self) -> None:
+        import ray
+
+        for actor in self.actors.values():
+            ray.kill(actor, no_restart=True)
+        self.actors = {}
