@@ -23,24 +23,41 @@ class Logger(Protocol):
     def close(self) -> None: ...
 
 
+class LogWriteError(OSError):
+    """A record could not be appended (a full disk, a file-size limit): nothing of it is in the file."""
+
+
 class JsonlLogger:
-    """Appends one line per record; line-buffered (a crash loses at most the line being
-    written) and locked (the parameter server writes from two threads)."""
+    """Appends one line per record with one write call, locked (the parameter server writes
+    from two threads). A failed write cuts the file back to its last whole line and raises
+    LogWriteError: a crash or a full disk never leaves a torn record behind it."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("a", buffering=1)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         self._lock = threading.Lock()
 
     def write(self, values: dict[str, Any], step: int) -> None:
-        line = json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n"
+        line = (json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n").encode()
         with self._lock:
-            self._file.write(line)
+            end = os.lseek(self._fd, 0, os.SEEK_END)
+            try:
+                written = os.write(self._fd, line)
+                if written != len(line):
+                    raise OSError(f"only {written} of {len(line)} bytes written")
+            except OSError as e:
+                try:
+                    os.ftruncate(self._fd, end)
+                except OSError:
+                    pass
+                raise LogWriteError(f"{self.path}: {e.strerror or e}") from e
 
     def close(self) -> None:
         with self._lock:
-            self._file.close()
+            if self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
 
 
 class TensorBoardLogger:

@@ -14,11 +14,16 @@ pod's, a node's) up to its last checkpoint, with its log up to the last sync.
 
 from __future__ import annotations
 
+import json
 import threading
+import time
 from pathlib import Path
 
 CHECKPOINT = "checkpoint.pt"
-LOGS = ("metrics.jsonl", "metrics.rolled_back.jsonl", "run.json")
+OWNER = "aec_dist_run.json"
+"""Names the run whose copy the storage holds: a fresh launch refuses a storage another run
+owns, and a run checks it before each upload (two hosts sharing a URI do not interleave)."""
+LOGS = ("metrics.jsonl", "metrics.rolled_back.jsonl", "tests.jsonl", "tests.rolled_back.jsonl", "run.json")
 """The logs a run keeps in its storage, besides tensorboard/ (the token never goes there)."""
 
 
@@ -59,9 +64,36 @@ class RunStorage:
         except Exception as e:  # noqa: BLE001
             raise StorageError(f"cannot write to --storage {self.uri}: {e}") from e
 
-    def upload(self, local: Path, name: str | None = None) -> None:
+    def owner(self) -> str:
+        """The run id of the run whose copy this is: "" for an empty storage, "unknown" for one
+        that holds a run's files without the owner file (written before it existed)."""
+        try:
+            with self.fs.open_input_stream(self._path(OWNER)) as f:
+                return str(json.loads(f.read().decode()).get("run_id", "unknown"))
+        except FileNotFoundError:
+            return "unknown" if any(self.exists(n) for n in (CHECKPOINT, "metrics.jsonl")) else ""
+        except (OSError, ValueError) as e:
+            raise StorageError(f"--storage {self.uri}: cannot read {OWNER}: {e}") from e
+
+    def claim(self, run_id: str) -> None:
+        """This run's copy from now on (a run continuing the owner's takes it over)."""
+        with self._lock:
+            self.fs.create_dir(self.root, recursive=True)
+            with self.fs.open_output_stream(self._path(OWNER)) as out:
+                out.write(json.dumps({"run_id": run_id, "claimed": time.time()}).encode())
+
+    def check_owner(self, run_id: str) -> None:
+        owner = self.owner()
+        if owner != run_id:
+            raise StorageError(f"--storage {self.uri} now holds run {owner or 'nothing'}'s copy, not this run's "
+                               f"({run_id}): not overwriting it")
+
+    def upload(self, local: Path, name: str | None = None, run_id: str = "") -> None:
         """Copy one local file there (written whole, then visible: S3 and GCS objects appear
-        at close; a local path is written to a temporary name and moved)."""
+        at close; a local path is written to a temporary name and moved); with run_id, only
+        while the storage is that run's."""
+        if run_id:
+            self.check_owner(run_id)
         name = name or local.name
         parent = Path(name).parent
         with self._lock:
@@ -73,9 +105,11 @@ class RunStorage:
             if tmp != self._path(name):
                 self.fs.move(tmp, self._path(name))
 
-    def upload_logs(self, run_dir: Path) -> None:
+    def upload_logs(self, run_dir: Path, run_id: str = "") -> None:
         """The run's logs and TensorBoard events (those that exist; the checkpoint is copied
-        when it is written)."""
+        when it is written), while the storage is run_id's."""
+        if run_id:
+            self.check_owner(run_id)
         for name in LOGS:
             if (run_dir / name).is_file():
                 self.upload(run_dir / name)
@@ -110,8 +144,8 @@ class RunStorage:
 class Syncer:
     """Uploads a run's logs every `every_s` seconds in a background thread, and at stop."""
 
-    def __init__(self, storage: RunStorage, run_dir: Path, every_s: float):
-        self.storage, self.run_dir, self.every_s = storage, run_dir, every_s
+    def __init__(self, storage: RunStorage, run_dir: Path, every_s: float, run_id: str = ""):
+        self.storage, self.run_dir, self.every_s, self.run_id = storage, run_dir, every_s, run_id
         self._stop = threading.Event()
         self.error = ""
         self._thread = threading.Thread(target=self._loop, name="aec-storage-sync", daemon=True)
@@ -123,7 +157,7 @@ class Syncer:
 
     def sync(self) -> None:
         try:
-            self.storage.upload_logs(self.run_dir)
+            self.storage.upload_logs(self.run_dir, self.run_id)
             self.error = ""
         except Exception as e:  # noqa: BLE001 - reported in the status; the run goes on
             self.error = f"{type(e).__name__}: {e}"

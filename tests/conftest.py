@@ -16,12 +16,20 @@ def env(stimuli):
     e.close()
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(autouse=True)
+def _bystander_beside_ray_tests(request):
+    """The bystander cluster starts with the first test marked `ray` (a module that starts
+    Ray): `pytest tests/learner`, the inner loop of whoever edits the update, pays no Ray."""
+    if request.node.get_closest_marker("ray"):
+        request.getfixturevalue("bystander_cluster")
+
+
+@pytest.fixture(scope="session")
 def bystander_cluster():
     """Another Ray cluster on this machine (a user's, say), on its own ports and temp dir,
-    up for the whole session: every test must leave it alone (stop only what it started);
-    its GCS and raylet are checked alive at the end. AEC_TEST_NO_BYSTANDER=1 skips it
-    (a quicker local run of unit tests)."""
+    up from the first Ray test to the end of the session: every test must leave it alone
+    (stop only what it started); its GCS and raylet are checked alive at the end.
+    AEC_TEST_NO_BYSTANDER=1 skips it."""
     import os
 
     if os.environ.get("AEC_TEST_NO_BYSTANDER"):

@@ -13,7 +13,10 @@ import ray
 
 from aec_dist.learner import checkpoint
 from aec_dist.learner.update import resolve_precision
-from tests.ray_helpers import attached_cluster, start_launch, tiny, wait_for
+from aec_dist.logs import read_jsonl
+from tests.ray_helpers import Output, attached_cluster, start_launch, tiny, wait_for
+
+pytestmark = pytest.mark.ray
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +35,7 @@ def run(cluster, tmp_path_factory, request):
     info = wait_for(lambda: (cwd / "run" / "run.json").is_file() and json.loads((cwd / "run" / "run.json").read_text()),
                     60, what="run.json")
     server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")
-    yield {"proc": proc, "cwd": cwd, "run_id": info["run_id"], "server": server}
+    yield {"proc": proc, "output": Output(proc), "cwd": cwd, "run_id": info["run_id"], "server": server}
     if proc.poll() is None:
         proc.kill()
     proc.wait()
@@ -50,59 +53,104 @@ def status(run):
 
 
 def test_joins_the_running_cluster_and_trains(run):
-    s = wait_for(lambda: (st := status(run))["counters"]["episodes"] >= 10 and st, 120, what="10 episodes")
-    assert set(s["workers"]) == {0, 1} and all(w["state"] == "running" for w in s["workers"].values())
+    s = wait_for(lambda: (st := status(run)).episodes >= 10 and st, 120, what="10 episodes")
+    assert set(s.workers) == {0, 1} and all(w.state == "running" for w in s.workers.values())
 
 
 def test_a_killed_worker_is_restarted_with_its_buffer(run):
     before = status(run)
-    victim = before["workers"][0]
-    os.kill(victim["pid"], signal.SIGKILL)
-    after = wait_for(lambda: (st := status(run))["workers"][0].get("restarts", 0) == 1
-                     and st["workers"][0]["pid"] != victim["pid"] and st, 120, what="the worker's restart")
+    victim = before.workers[0]
+    os.kill(victim.pid, signal.SIGKILL)
+    after = wait_for(lambda: (st := status(run)).workers[0].restarts == 1 and st.workers[0].pid != victim.pid and st,
+                     120, what="the worker's restart")
     # Lost: at most the episode in flight. Its buffer came back from the server's mirror.
-    assert after["workers"][0]["restored_transitions"] >= min(100, 10 * victim["episodes"])
-    resumed = wait_for(lambda: (st := status(run))["workers"][0]["episodes"] >= victim["episodes"] + 3 and st,
+    assert after.workers[0].restored_transitions >= min(100, 10 * victim.episodes)
+    resumed = wait_for(lambda: (st := status(run)).workers[0].episodes >= victim.episodes + 3 and st,
                        120, what="the restarted worker to push again")
-    assert resumed["counters"]["episodes"] > before["counters"]["episodes"]
+    assert resumed.episodes > before.episodes
     assert run["proc"].poll() is None
+    # the run's own line for it: which one, what it lost, that it is back
+    line = r"^worker 0 back \(restart 1, pid \d+\): lost its episode in flight; replay buffer restored from the " \
+           r"server \(\d+ transitions\)$"
+    wait_for(lambda: re.search(line, run["output"].text(), re.M), 30, what="the launch's line for it")
 
 
 def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
-    before = wait_for(lambda: (st := status(run))["checkpoint"]["version"] >= 5 and st, 120, what="a checkpoint")
-    os.kill(before["pid"], signal.SIGKILL)
-    after = wait_for(lambda: (st := status(run))["incarnation"] != before["incarnation"] and st, 120,
+    before = wait_for(lambda: (st := status(run)).last_checkpoint.version >= 5 and st, 120, what="a checkpoint")
+    os.kill(before.server_pid, signal.SIGKILL)
+    after = wait_for(lambda: (st := status(run)).server_incarnation != before.server_incarnation and st, 120,
                      what="the server's restart")
-    assert after["version"] >= before["checkpoint"]["version"]  # never back past the checkpoint
-    assert after["counters"]["restarts"] == before["counters"]["restarts"] + 1
-    assert after["restored_from"].endswith("checkpoint.pt")
-    carried_on = wait_for(lambda: (st := status(run))["counters"]["episodes"] >= after["counters"]["episodes"] + 5
-                          and st, 120, what="the workers to carry on")
+    assert after.weight_version >= before.last_checkpoint.version  # never back past the checkpoint
+    assert after.server_restarts == before.server_restarts + 1
+    assert after.restored_from.endswith("checkpoint.pt")
+    carried_on = wait_for(lambda: (st := status(run)).episodes >= after.episodes + 5 and st, 120,
+                          what="the workers to carry on")
     # Every worker had an episode in flight on the old incarnation's weights: dropped, not applied.
-    assert carried_on["counters"]["dropped_restart"] >= 1 and run["proc"].poll() is None
-    assert set(carried_on["workers"]) == {0, 1}  # both workers pushed to the new incarnation
+    assert carried_on.updates_dropped["restart"] >= 1 and run["proc"].poll() is None
+    assert set(carried_on.workers) == {0, 1}  # both workers pushed to the new incarnation
     # Ray's restart record counts the server's restart; the workers told it theirs.
-    assert carried_on["workers"][0]["restarts"] == 1 and carried_on["workers"][1]["restarts"] == 0
-    assert carried_on["node"] == before["node"]  # pinned to the launcher's node
+    assert carried_on.workers[0].restarts == 1 and carried_on.workers[1].restarts == 0
+    assert carried_on.server_node_id == before.server_node_id  # pinned to the launcher's node
     # the restarted learner computes where the first one did (no GPU here: the CPU)
-    assert carried_on["learner_device"] == before["learner_device"]
+    assert carried_on.learner_device == before.learner_device
     # what the detection gives on this CPU (fp32 where bf16 is not native, or with AEC_NATIVE_BF16=0)
-    assert before["learner_device"] == ("" if before["mode"] == "gradients" else f"cpu {resolve_precision('auto')}")
+    assert before.learner_device == ("" if before.mode == "gradients" else f"cpu {resolve_precision('auto')}")
+    # one line of the run's own says it, with what it cost; Ray's raw paragraph about the death does not
+    line = (rf"^parameter server restarted \(restart 1, pid {after.server_pid}\) from the checkpoint at version "
+            rf"{after.weight_version}: \d+ updates lost since, \d+ pushes dropped \(computed on the lost weights\)$")
+    wait_for(lambda: re.search(line, run["output"].text(), re.M), 30, what="the launch's line for the restart")
+    assert "A worker died or was killed" not in run["output"].text()
 
 
 def test_sigint_checkpoints_and_exits_cleanly(run):
     last = status(run)
     start = time.time()
     run["proc"].send_signal(signal.SIGINT)
-    out, _ = run["proc"].communicate(timeout=60)
+    out = run["output"].wait(timeout=60)
     assert run["proc"].returncode == 0, out
     assert time.time() - start < 45
     assert "stopped by SIGINT" in out
-    # the run's own line for the killed worker: which one, what it lost, that it is back
-    assert re.search(r"^worker 0 back \(restart 1, pid \d+\): lost its episode in flight; replay buffer restored "
-                     r"from the server \(\d+ transitions\)$", out, re.M), out
     ckpt = checkpoint.load(run["cwd"] / "run")
-    assert ckpt.version >= last["version"] and ckpt.run_id == run["run_id"]
-    rid = run["run_id"]
-    names = [f"aec-param-server-{rid}", f"aec-evaluator-{rid}", f"aec-worker-0-{rid}", f"aec-worker-1-{rid}"]
-    assert [n for n in names if _actor(n) is not None] == []  # no actor of the run is left
+    assert ckpt.version >= last.weight_version and ckpt.run_id == run["run_id"]
+    # the server was closed before the launcher exited: its log holds every episode up to the checkpoint
+    steps = {r["step"] for r in read_jsonl(run["cwd"] / "run" / "metrics.jsonl") if r.get("applied")}
+    assert set(range(1, ckpt.counters["episodes"] + 1)) <= steps
+
+
+def test_a_killed_weight_shard_restarts_the_server_while_workers_and_evaluations_go_on(cluster, tmp_path):
+    """--shards 3 with workers and the evaluator: a shard SIGKILLed mid-run makes the server
+    restart from its checkpoint with new shards; the workers and the evaluator, who fetch
+    the weights from the shards, wait for it instead of dying, and the run goes on."""
+    proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "5",
+                         "--checkpoint-every", "5", "--shards", "3", "--run-dir", "run", *tiny()], cwd=tmp_path)
+    output = Output(proc)
+    try:
+        info = wait_for(lambda: (tmp_path / "run" / "run.json").is_file()
+                        and json.loads((tmp_path / "run" / "run.json").read_text()), 60, what="run.json")
+        server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")
+
+        def tests_logged():
+            log = tmp_path / "run" / "metrics.jsonl"
+            return [r for r in read_jsonl(log) if "errors/test_pan" in r] if log.is_file() else []
+
+        before = wait_for(lambda: (st := ray.get(server.status.remote())).last_checkpoint.version >= 5
+                          and tests_logged() and st, 240, what="a checkpoint and a test")
+        os.kill(before.shards[1]["pid"], signal.SIGKILL)
+        after = wait_for(lambda: (st := _try_status(server)) and st.server_incarnation != before.server_incarnation
+                         and st.episodes > before.episodes + 3 and st, 240, what="the server's restart, and training")
+        assert not {s["pid"] for s in after.shards} & {s["pid"] for s in before.shards}  # new shards
+        assert all(w.restarts == 0 for w in after.workers.values())  # no worker died of it
+        n = len(tests_logged())
+        wait_for(lambda: len(tests_logged()) >= n + 1, 240, what="an evaluation after the restart")
+        assert proc.poll() is None
+    finally:
+        proc.send_signal(signal.SIGINT)
+    out = output.wait(timeout=120)
+    assert proc.returncode == 0 and "parameter server restarted (restart 1" in out, out
+
+
+def _try_status(server):
+    try:
+        return ray.get(server.status.remote(), timeout=30)
+    except ray.exceptions.RayError:
+        return None

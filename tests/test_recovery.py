@@ -3,6 +3,7 @@ it touches anything there; a launcher killed with SIGKILL mid-run is resumed wit
 step counted exactly once; bad pushes and failing actors end in a checkpoint and a clear
 error, not a traceback. Real launches on an embedded local Ray."""
 
+import json
 import os
 import resource
 import shutil
@@ -11,6 +12,7 @@ import signal
 import cv2
 import grpc
 import numpy as np
+import pytest
 from skimage import data
 
 from aec_dist.learner import checkpoint
@@ -18,6 +20,8 @@ from aec_dist.logs import read_jsonl
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import descendants, grpc_address, grpc_status, launch, start_launch, tiny, wait_for
+
+pytestmark = pytest.mark.ray
 
 
 def applied_steps(run_dir):
@@ -69,8 +73,7 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     assert resumed.returncode == 0, out
     final = checkpoint.load(run_dir)
     steps = applied_steps(run_dir)
-    assert steps == sorted(steps) or sorted(steps) == list(range(1, len(steps) + 1))
-    assert sorted(steps) == list(range(1, final.counters["episodes"] + 1))  # every step, exactly once
+    assert steps == list(range(1, final.counters["episodes"] + 1))  # every step, exactly once, in order
     applied_after = sum(1 for r in read_jsonl(run_dir / "metrics.jsonl")
                         if r.get("applied") and r["step"] > saved.counters["episodes"])
     assert final.version == saved.version + applied_after
@@ -108,7 +111,7 @@ def test_an_oversized_gradient_is_dropped_and_the_weights_stay_trainable(tmp_pat
         weights = ray.get(ray.get(actor.latest.remote())[1][0]).flat
         assert np.isfinite(weights).all()
         status = ray.get(actor.status.remote())
-        assert status["counters"]["dropped_too_large"] == 1 and status["version"] == 1
+        assert status.updates_dropped["too_large"] == 1 and status.weight_version == 1
         ray.kill(actor)
     finally:
         ray.shutdown()
@@ -190,3 +193,58 @@ def test_a_killed_evaluator_comes_back_and_evaluations_go_on(tmp_path):
         out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out
 
+
+
+def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_path):
+    """The log (not only the checkpoint) meets a full disk (RLIMIT_FSIZE just above its size):
+    the status says so, the run stops by itself with an error, the log holds only whole
+    records, and no checkpoint is ahead of it."""
+    run_dir = tmp_path / "run"
+    flags = tiny()
+    proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "5",
+                         "--run-dir", "run", *flags], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    try:
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st, 180,
+                          what="a first checkpoint")
+        limit = (run_dir / "metrics.jsonl").stat().st_size + 40_000  # ~20 more records
+        resource.prlimit(before.server_pid, resource.RLIMIT_FSIZE, (limit, limit))
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.writer_error and st, 180,
+                          what="the log to fail")
+        assert "the run's log cannot be written" in failed.writer_error and "wait in memory" in failed.writer_error
+        out, _ = proc.communicate(timeout=180)  # it stops by itself
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and "stopping: the run's log cannot be written" in out, out
+    assert "error: the run's log could not be written" in out
+    text = (run_dir / "metrics.jsonl").read_text()
+    assert len(text) <= limit and text.endswith("\n")
+    records = [json.loads(line) for line in text.splitlines()]  # every line whole
+    ckpt = checkpoint.load(run_dir)
+    assert ckpt.counters["episodes"] <= max(r["step"] for r in records)  # never ahead of the log
+
+
+def test_a_restarted_server_that_cannot_read_its_checkpoint_fails_loudly(tmp_path):
+    """Its own checkpoint unreadable (a bad disk, no memory to load it): the restarted server
+    refuses to start over (at version 0, or from an older --resume source); the run ends
+    with an error naming the checkpoint, and the file is left as it was for a look."""
+    run_dir = tmp_path / "run"
+    flags = tiny()
+    proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "5",
+                         "--run-dir", "run", *flags], cwd=tmp_path)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    try:
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st, 180,
+                          what="a first checkpoint")
+        damaged = (run_dir / "checkpoint.pt").read_bytes()[:1000]
+        (run_dir / "checkpoint.pt").write_bytes(damaged)
+        os.kill(before.server_pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out
+    assert "error: an actor of the run failed" in out and "is not a readable checkpoint" in out, out
+    assert (run_dir / "checkpoint.pt").read_bytes() == damaged
+    assert not (run_dir / "metrics.rolled_back.jsonl").exists()  # the log was not moved aside to start over

@@ -16,6 +16,8 @@ from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import attached_cluster, grpc_address, grpc_status, start_launch, tiny, wait_for
 
+pytestmark = pytest.mark.ray
+
 
 @pytest.fixture(scope="module")
 def cluster():
@@ -55,21 +57,32 @@ def _running(status):
     return sorted(w.index for w in status.workers if w.state == "running")
 
 
+def _groups():
+    """The cluster's placement groups that hold or wait for CPUs."""
+    return {g for g, info in ray.util.placement_group_table().items() if info["state"] in ("CREATED", "PENDING")}
+
+
 def test_resize_needs_the_token_and_a_valid_count(run):
+    before, groups = _status(run["stub"]), _groups()
     with pytest.raises(grpc.RpcError) as e:
         run["stub"].ResizeWorkers(pb.ResizeWorkersRequest(workers=3), timeout=10)
     assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
     with pytest.raises(grpc.RpcError) as e:
         _resize(run, 0)
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "[1, 10000]" in e.value.details()
+    free = 10 - before.workers_target
     with pytest.raises(grpc.RpcError) as e:
-        _resize(run, 11)  # the cluster has 10 CPUs: no room for 9 more workers
-    assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "no CPU for 9 more workers" in e.value.details()
-    status = _status(run["stub"])  # refused as a whole: nothing was started
-    assert status.workers_target == 2 and _running(status) == [0, 1] and status.staleness.bound == 3 * 2 + 8
+        _resize(run, 11)  # the cluster has 10 CPUs: no room for that many more workers
+    assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert f"no CPU for {11 - before.workers_target} more workers: {free:g} of 10 CPUs" in e.value.details()
+    after = _status(run["stub"])  # refused as a whole: nothing was started or removed
+    assert (after.workers_target, _running(after), after.staleness.bound) == (
+        before.workers_target, _running(before), before.staleness.bound)
+    assert _groups() == groups  # and no CPU was left reserved
 
 
-def test_grow_to_3_then_10_without_stale_drops(run):
+def test_a_run_grows_shrinks_and_reports_each_change_without_losing_an_applied_gradient(run):
+    """2 -> 3 (gRPC) -> 10 (the status CLI) -> 1 worker while it trains, then SIGINT."""
     reply = _resize(run, 3)
     assert (reply.workers, list(reply.added), list(reply.removed), reply.staleness_bound) == (3, [2], [], 17)
     new = list(reply.added)  # a new index: its own seed stream
@@ -91,8 +104,7 @@ def test_grow_to_3_then_10_without_stale_drops(run):
     assert s.staleness.bound == 38 and s.staleness.max <= 38
     assert s.updates_applied > before.updates_applied
 
-
-def test_shrink_to_1_keeps_training(run):
+    # shrink to 1: the newest go, each after its push in flight
     before = _status(run["stub"])
     reply = _resize(run, 1)
     assert reply.workers == 1 and len(reply.removed) == 9 and 0 not in reply.removed
@@ -105,9 +117,12 @@ def test_shrink_to_1_keeps_training(run):
     assert later.updates_dropped["stale"] == 0
     assert all(w.state == "removed" for w in later.workers if w.index != 0)
     assert before.episodes < later.episodes
+    # while the run still trains, the removed workers' actors are gone (not only once the launcher ends)
+    run_id = later.run_id
+    names = [a["name"] for a in ray.util.list_named_actors(all_namespaces=True)
+             if isinstance(a, dict) and a.get("name", "").startswith("aec-worker-") and run_id in a["name"]]
+    assert names == [f"aec-worker-0-{run_id}"]
 
-
-def test_the_run_reports_each_change_and_loses_no_applied_gradient(run):
     run["proc"].send_signal(signal.SIGINT)
     out, _ = run["proc"].communicate(timeout=90)
     assert run["proc"].returncode == 0, out
@@ -117,13 +132,8 @@ def test_the_run_reports_each_change_and_loses_no_applied_gradient(run):
     assert " lost" not in out  # a removal is not a loss
     records = [json.loads(line) for line in (run["cwd"] / "run" / "metrics.jsonl").read_text().splitlines()]
     applied = [r for r in records if r.get("applied")]
-    last = json.loads((run["cwd"] / "run" / "run.json").read_text())
-    assert last["run_id"]
     # every applied gradient is one logged episode, numbered without a gap, none twice
     assert [r["step"] for r in applied] == list(range(1, len(applied) + 1))
     assert applied[-1]["version"] == len(applied)
-    # every worker of the run had its gradients applied; the removed ones' actors are gone
+    # every worker of the run had its gradients applied
     assert {r["worker"] for r in applied} == set(range(0, max(r["worker"] for r in applied) + 1))
-    names = [a["name"] for a in ray.util.list_named_actors(all_namespaces=True)
-             if isinstance(a, dict) and a.get("name", "").startswith("aec-worker-") and last["run_id"] in a["name"]]
-    assert names == []

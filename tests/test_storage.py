@@ -4,6 +4,7 @@ resumed from its bucket with every step counted once."""
 
 import os
 import shutil
+import signal
 
 import pytest
 
@@ -11,6 +12,8 @@ from aec_dist.learner import checkpoint
 from aec_dist.logs import read_jsonl
 from aec_dist.storage import RunStorage, StorageError
 from tests.ray_helpers import free_port, launch, tiny
+
+pytestmark = pytest.mark.ray
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +79,79 @@ def test_storage_that_cannot_be_written_is_a_clear_error(tmp_path):
     assert out.returncode == 2 and "cannot write to --storage s3://runs/x" in out.stderr, out.stderr
     with pytest.raises(StorageError):
         RunStorage("nosuchscheme://x")
+
+
+@pytest.mark.parametrize("uri", ["s3://AKIAEXAMPLE:secretkey@runs/x", "s3://runs/x?access_key=AKIA&secret_key=s",
+                                 "gs://runs/x?session_token=t"])
+def test_credentials_in_a_storage_uri_are_refused_and_nothing_is_written(tmp_path, capsys, uri):
+    from aec_dist import launch as cli
+
+    for flag in ("--storage", "--resume"):
+        assert cli.main([flag, uri, "--run-dir", str(tmp_path / "run"), *tiny()]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"error: {flag}: the URI holds credentials" in err
+        assert "AWS_ACCESS_KEY_ID" in err and "secret" not in err.replace("AWS_SECRET_ACCESS_KEY", "")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_storage_inside_the_run_directory_is_refused(tmp_path, capsys):
+    from aec_dist import launch as cli
+
+    for storage in (tmp_path / "run", tmp_path / "run" / "copy", tmp_path):
+        assert cli.main(["--storage", str(storage), "--run-dir", str(tmp_path / "run"), *tiny()]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "overlaps --run-dir" in err and "outside the run directory" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_storage_holding_another_run_is_refused_then_taken_only_by_that_runs_continuation(tmp_path, capsys):
+    from aec_dist import launch as cli
+
+    store = tmp_path / "store"
+    first = launch(["--workers", "1", "--episodes", "12", "--eval-every", "0", "--checkpoint-every", "6",
+                    "--storage", str(store), "--storage-sync-s", "1", "--run-dir", "a", *tiny()], cwd=tmp_path)
+    assert first.returncode == 0, first.stdout + first.stderr
+    owner = RunStorage(str(store)).owner()
+    assert owner == checkpoint.load(tmp_path / "a").run_id
+    before = {p.name: p.read_bytes() for p in store.iterdir() if p.is_file()}
+    # a fresh launch (a re-run of a job after a lost disk, another host) would replace it: refused
+    assert cli.main(["--storage", str(store), "--run-dir", str(tmp_path / "b"), *tiny()]) == 2
+    assert f"holds another run's copy (run {owner})" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists() and {p.name: p.read_bytes() for p in store.iterdir() if p.is_file()} == before
+    # continuing that run takes the storage over
+    second = launch(["--workers", "1", "--episodes", "18", "--eval-every", "0", "--resume", "a", "--storage",
+                     str(store), "--run-dir", "c", *tiny()], cwd=tmp_path)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert RunStorage(str(store)).owner() == checkpoint.load(tmp_path / "c").run_id != owner
+
+
+def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(tmp_path):
+    """Another run (another host) takes the storage over mid-run: this run's copies are then
+    refused (its files are not overwritten), the status and the progress line say why, and
+    the launch ends with an error: its last copy did not happen."""
+    import grpc
+
+    from aec_dist.v1 import status_pb2_grpc as pb_grpc
+    from tests.ray_helpers import Output, grpc_address, grpc_status, start_launch, wait_for
+
+    store = tmp_path / "store"
+    flags = tiny()
+    proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--storage", str(store),
+                         "--storage-sync-s", "1", "--run-dir", "run", *flags], cwd=tmp_path)
+    output = Output(proc)
+    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    try:
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= 3 and (store / "metrics.jsonl").is_file(), 180,
+                 what="a first copy")
+        RunStorage(str(store)).claim("someone-else")
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.storage_error and st, 60, what="the sync to fail")
+        assert "holds run someone-else's copy, not this run's" in failed.storage_error
+        (store / "metrics.jsonl").write_text("theirs\n")  # (after a refused sync: none of ours is under way)
+        wait_for(lambda: "storage: --storage" in output.text(), 30, what="the progress line to say it")
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= failed.episodes + 3 and st.storage_error, 120,
+                 what="more refused syncs")
+    finally:
+        proc.send_signal(signal.SIGINT)
+    out = output.wait(timeout=120)
+    assert proc.returncode == 1 and "error: the last copy to --storage failed" in out, out
+    assert (store / "metrics.jsonl").read_text() == "theirs\n"  # not overwritten

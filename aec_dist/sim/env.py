@@ -219,8 +219,9 @@ class BinocularHeadEnv(gym.Env):
             self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
             self.textures_loaded += 1
             n = self.config.episodes_per_texture
-            turns = [int(t) for _ in range(-(-n // 4)) for t in rng.permutation(4)]
-            self._turns_left = turns[:n]  # (popped from the end: for 4 the draws of earlier releases)
+            perms = [rng.permutation(4) for _ in range(-(-n // 4))]
+            # popped from the end: the first permutation first (for 4, the draws and order of earlier releases)
+            self._turns_left = [int(t) for perm in reversed(perms) for t in perm][-n:]
         self.quarter_turns = int(self._turns_left.pop())
         self.stimulus_name = f"{self._crop_name}@{90 * self.quarter_turns}deg"
 

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from aec_dist.config import Config
+from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import deg_to_px, fixation_vergence_px
 
 
@@ -110,3 +112,20 @@ def test_pan_range_is_20_degrees_by_default(env):
     for _ in range(10):
         env.step(np.array([8, 4, 4]))
     assert env.head.state.pan == pytest.approx(deg_to_px(20.0))
+
+
+@pytest.mark.parametrize("per_texture", [1, 4, 6])
+def test_a_crop_serves_episodes_per_texture_episodes_turned_each_time(stimuli, per_texture):
+    e = BinocularHeadEnv(Config(episodes_per_texture=per_texture), stimuli)
+    try:
+        e.reset(seed=3)
+        loads, turns = [e.textures_loaded], [e.quarter_turns]
+        for _ in range(2 * per_texture - 1):
+            e.reset()
+            loads.append(e.textures_loaded)
+            turns.append(e.quarter_turns)
+    finally:
+        e.close()
+    assert loads == [1] * per_texture + [2] * per_texture  # a new crop every per_texture episodes
+    first = turns[:per_texture]
+    assert len(set(first[:4])) == min(per_texture, 4)  # the four turns before any repeats

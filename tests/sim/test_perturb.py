@@ -10,6 +10,8 @@ from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import ACTIONS, fixation_vergence_px
 from aec_dist.sim.perturb import NOMINAL, Perturbation, PerturbationError, Schedule
 
+pytestmark = pytest.mark.ray
+
 ZERO = int(np.flatnonzero(ACTIONS == 0)[0])
 PLUS_2 = int(np.flatnonzero(ACTIONS == 2)[0])
 
@@ -111,5 +113,7 @@ def test_schedules_parse_and_bad_ones_fail_clearly():
                           ("8000:pan_gain=2;5000:pan_gain=1", "must increase")):
         with pytest.raises(PerturbationError, match=message):
             Schedule(text)
+    from aec_dist.launch import check_inputs  # a bad --perturb is refused before anything starts
+
     with pytest.raises(ConfigError, match="perturb: unknown perturbation"):
-        Config(perturb="10:vergence_gian=2")
+        check_inputs(Config(perturb="10:vergence_gian=2"))
