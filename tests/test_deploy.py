@@ -78,8 +78,12 @@ def test_kuberay_manifests_name_the_image_and_entrypoint():
                for g in job["spec"]["rayClusterSpec"]["workerGroupSpecs"]
                for c in g["template"]["spec"]["containers"])
     assert config.workers <= cpus and config.grpc_address.startswith("0.0.0.0:")
-    # the run directory lives on the claimed volume, not on the head pod's own disk
+    # bound beyond the pod: TLS from a mounted secret, reads behind the token
+    assert config.grpc_read_token and config.grpc_tls_cert.startswith("/etc/aec-dist-tls/")
     head = job["spec"]["rayClusterSpec"]["headGroupSpec"]["template"]["spec"]
+    tls = next(m for m in head["containers"][0]["volumeMounts"] if config.grpc_tls_cert.startswith(m["mountPath"]))
+    assert next(v for v in head["volumes"] if v["name"] == tls["name"])["secret"]["secretName"]
+    # the run directory lives on the claimed volume, not on the head pod's own disk
     mount = next(m for m in head["containers"][0]["volumeMounts"] if config.run_dir.startswith(m["mountPath"] + "/"))
     volume = next(v for v in head["volumes"] if v["name"] == mount["name"])
     claim = yaml.safe_load((DEPLOY / "kuberay" / "runs-pvc.yaml").read_text())

@@ -7,6 +7,9 @@
 # a new RayJob continues the run with --resume /runs/rayjob. Without a volume, a bucket
 # does the same: --storage s3://BUCKET/runs/rayjob (credentials from the pod's service
 # account or AWS_* variables), then --resume s3://BUCKET/runs/rayjob.
+# The status service binds 0.0.0.0, so it is served over TLS with reads behind the token:
+#   kubectl create secret tls aec-dist-status-tls --cert=status.crt --key=status.key   # once
+# (clients: python -m aec_dist.status --tls-ca status.crt --token-file <run dir>/grpc_token).
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -14,7 +17,8 @@ metadata:
 spec:
   entrypoint: >-
     python -m aec_dist.launch --workers 8 --episodes 10000 --run-dir /runs/rayjob
-    --grpc-address 0.0.0.0:50051
+    --grpc-address 0.0.0.0:50051 --grpc-tls-cert /etc/aec-dist-tls/tls.crt
+    --grpc-tls-key /etc/aec-dist-tls/tls.key --grpc-read-token
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600
   rayClusterSpec:
@@ -40,9 +44,12 @@ spec:
                 - {containerPort: 50051, name: aec-status}
               volumeMounts:
                 - {name: runs, mountPath: /runs}
+                - {name: status-tls, mountPath: /etc/aec-dist-tls, readOnly: true}
           volumes:
             - name: runs
               persistentVolumeClaim: {claimName: aec-dist-runs}
+            - name: status-tls
+              secret: {secretName: aec-dist-status-tls}
     workerGroupSpecs:
       - groupName: cpu
         replicas: 2
