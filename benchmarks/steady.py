@@ -1,0 +1,268 @@
+"""The steadiness arms (issue 27): each arm a sweep of seeds, compared on one table and figure.
+
+    python -m benchmarks.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out benchmarks/results/steady]
+                                [--window 3000 5000] [--episodes 5000]
+
+An arm is a `python -m aec_dist.sweep` directory (3 seeds x 5 000 episodes of one setting,
+the periodic test every 500, with --ema-decay its raw weights tested beside the averaged
+ones); its code commit is read from ARM/commit.txt. Per trial, from its metrics.jsonl and
+tests.jsonl:
+- the periodic test at the last tested episode and the mean of the last 3 tests, per
+  joint, on the paper's 16-start statistic and the 4-start one, for the tested (averaged)
+  and the raw weights; the 90 % bootstrap interval of the last-3 mean over stimuli;
+- the sd of consecutive-test differences over the --window of episodes, per joint;
+- magno bursts: runs of 50-episode blocks whose magno autoencoder loss is above 2x the
+  median of the 20 blocks before (and their largest ratio); what the 200 episodes before
+  each burst looked like against the run (the diagnosis: largest slips, joint-limit hits,
+  crops, critic gradient norms);
+- the final large test (mean, interval, its own sd) and episodes/s.
+Writes OUT/<arm>-s<seed>.json per trial (with the commit and the CPU model), OUT/summary.json,
+OUT/table.md and OUT/curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from aec_dist.learner.evaluation import bootstrap_interval
+from aec_dist.logs import read_jsonl
+from aec_dist.sim.head import JOINTS
+from benchmarks.common import RESULTS
+
+OUT = RESULTS / "steady"
+BLOCK = 50
+BURST_RATIO = 2.0
+BASELINE_BLOCKS = 20
+BEFORE = 200
+"""Episodes before a burst whose numbers are compared with the run's (the diagnosis)."""
+DIAGNOSIS_KEYS = ("episode/max_slip", "episode/limit_hits", "episode/max_vergence_error", "grads/critic_pan_norm",
+                  "grads/critic_tilt_norm", "grads/ae_magno_norm", "losses/critic_pan", "losses/critic_tilt",
+                  "errors/train_pan", "errors/train_tilt", "perf/staleness")
+
+
+def blocks(applied: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(last episode, mean of key) per block of BLOCK applied episodes."""
+    n = len(applied) // BLOCK
+    values = np.array([np.mean([r[key] for r in applied[i * BLOCK:(i + 1) * BLOCK] if key in r]) for i in range(n)])
+    ends = np.array([applied[(i + 1) * BLOCK - 1]["step"] for i in range(n)])
+    return ends, values
+
+
+def bursts(applied: list[dict], key: str = "losses/ae_magno", ratio: float = BURST_RATIO) -> list[dict]:
+    """Runs of blocks whose mean is above `ratio` x the median of the BASELINE_BLOCKS before."""
+    ends, values = blocks(applied, key)
+    out: list[dict] = []
+    for i in range(BASELINE_BLOCKS, len(values)):
+        r = values[i] / np.median(values[i - BASELINE_BLOCKS:i])
+        if r > ratio:
+            if out and out[-1]["last_block"] == i - 1:
+                out[-1].update(last_block=i, end=int(ends[i]), max_ratio=max(out[-1]["max_ratio"], float(r)))
+            else:
+                out.append({"first_block": i, "last_block": i, "start": int(ends[i] - BLOCK + 1), "end": int(ends[i]),
+                            "max_ratio": float(r)})
+    return out
+
+
+def largest_ratio(applied: list[dict], key: str = "losses/ae_magno") -> float:
+    ends, values = blocks(applied, key)
+    ratios = [values[i] / np.median(values[i - BASELINE_BLOCKS:i]) for i in range(BASELINE_BLOCKS, len(values))]
+    return float(max(ratios)) if ratios else float("nan")
+
+
+def diagnose(applied: list[dict], burst: dict) -> dict:
+    """The BEFORE episodes before a burst (and its first block) against the whole run: the
+    mean of each DIAGNOSIS_KEYS number, its ratio to the run's, and the crops seen most."""
+    before = [r for r in applied if burst["start"] - BEFORE <= r["step"] < burst["start"]]
+    during = [r for r in applied if burst["start"] <= r["step"] <= burst["end"]]
+    out: dict = {}
+    for key in DIAGNOSIS_KEYS:
+        run = [r[key] for r in applied if key in r]
+        if not run:
+            continue
+        base = float(np.mean(run))
+        for name, part in (("before", before), ("during", during)):
+            v = [r[key] for r in part if key in r]
+            if v:
+                out.setdefault(key, {})[name] = float(np.mean(v))
+                out[key][f"{name}_ratio"] = float(np.mean(v) / base) if base else None
+        out.setdefault(key, {})["run"] = base
+    crops: dict[str, int] = {}
+    for r in before + during:
+        if "episode/crop" in r:
+            name = str(r["episode/crop"]).split("@")[0]
+            crops[name] = crops.get(name, 0) + 1
+    out["crops_before_and_during"] = dict(sorted(crops.items(), key=lambda kv: -kv[1]))
+    return out
+
+
+def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
+    records = list(read_jsonl(run_dir / "metrics.jsonl"))
+    applied = [r for r in records if r.get("applied")]
+    periodic = [r for r in records if "errors/test_pan" in r]
+    large = [r for r in records if "errors/large_test_pan" in r]
+    runs = {r["step"]: r for r in read_jsonl(run_dir / "tests.jsonl") if not r.get("large")} \
+        if (run_dir / "tests.jsonl").is_file() else {}
+    config = json.loads((run_dir / "run.json").read_text())["config"]
+    out: dict = {"run_dir": str(run_dir), "seed": config["seed"], "config": config, "episodes": len(applied),
+                 "episodes_per_s": (len(applied) - 1) / (applied[-1]["time"] - applied[0]["time"]),
+                 "curve": {"episode": [r["step"] for r in periodic]}}
+    kinds = [("tested", "errors/test_", "final")] + ([("raw", "errors/test_raw_", "raw_final")]
+                                                     if periodic and "errors/test_raw_pan" in periodic[-1] else [])
+    for kind, prefix, final_key in kinds:
+        k = {"curve": {j: [r[f"{prefix}{j}"] for r in periodic] for j in JOINTS},
+             "curve_4start": {j: [r[f"{prefix}{j}_4start"] for r in periodic] for j in JOINTS},
+             "last": {j: periodic[-1][f"{prefix}{j}"] for j in JOINTS},
+             "last_4start": {j: periodic[-1][f"{prefix}{j}_4start"] for j in JOINTS},
+             "last3": {j: float(np.mean([r[f"{prefix}{j}"] for r in periodic[-3:]])) for j in JOINTS},
+             "last3_4start": {j: float(np.mean([r[f"{prefix}{j}_4start"] for r in periodic[-3:]])) for j in JOINTS}}
+        in_window = [r for r in periodic if window[0] <= r["step"] <= window[1]]
+        k["test_to_test_sd"] = {j: float(np.diff([r[f"{prefix}{j}"] for r in in_window]).std(ddof=1))
+                                if len(in_window) >= 3 else None for j in JOINTS}
+        last3 = [runs[r["step"]] for r in periodic[-3:] if r["step"] in runs and final_key in runs[r["step"]]]
+        if last3:  # each stimulus's mean over starts and the last 3 tests
+            k["last3_per_stimulus"] = {j: np.mean([np.abs(np.array(t[final_key][j])).mean(axis=0) for t in last3],
+                                                  axis=0).tolist() for j in JOINTS}
+        if large:
+            lp = "errors/large_test_" + ("raw_" if kind == "raw" else "")
+            k["large"] = {j: {s: large[-1][f"{lp}{j}{suffix}"] for s, suffix in
+                              (("mean", ""), ("mean_4start", "_4start"), ("ci_lo", "_ci_lo"), ("ci_hi", "_ci_hi"))}
+                          for j in JOINTS}
+            k["large"]["stimuli"] = large[-1].get("eval/stimuli")
+            k["large"]["episode"] = large[-1]["step"]
+        out[kind] = k
+    if runs and large:
+        out["large_test_sd_of_mean"] = _large_sd(run_dir)
+    found = bursts(applied)
+    out["bursts"] = [{**b, "diagnosis": diagnose(applied, b)} for b in found]
+    out["magno_largest_block_ratio"] = largest_ratio(applied)
+    out["parvo_largest_block_ratio"] = largest_ratio(applied, "losses/ae_parvo")
+    ends, magno = blocks(applied, "losses/ae_magno")
+    out["magno_blocks"] = {"episode": ends.tolist(), "loss": magno.tolist()}
+    return out
+
+
+def _large_sd(run_dir: Path) -> dict:
+    """The large test's own sd (bootstrap over its stimuli) per joint, tested weights."""
+    last = [r for r in read_jsonl(run_dir / "tests.jsonl") if r.get("large")][-1]
+    return {j: bootstrap_interval(np.abs(np.array(last["final"][j])).mean(axis=0))[2] for j in JOINTS}
+
+
+def arm_summary(name: str, trials: list[dict]) -> dict:
+    out: dict = {"arm": name, "seeds": [t["seed"] for t in trials], "episodes": [t["episodes"] for t in trials],
+                 "episodes_per_s": float(np.mean([t["episodes_per_s"] for t in trials])),
+                 "bursts_per_run": [len(t["bursts"]) for t in trials],
+                 "magno_largest_block_ratio": [t["magno_largest_block_ratio"] for t in trials]}
+    for kind in ("tested", "raw"):
+        if not all(kind in t for t in trials):
+            continue
+        k: dict = {}
+        for stat in ("last", "last_4start", "last3", "last3_4start"):
+            k[stat] = {j: float(np.mean([t[kind][stat][j] for t in trials])) for j in JOINTS}
+        k["test_to_test_sd_per_seed"] = {j: [t[kind]["test_to_test_sd"][j] for t in trials] for j in JOINTS}
+        if all("last3_per_stimulus" in t[kind] for t in trials):
+            k["last3_interval"] = {}
+            for j in JOINTS:
+                per_stimulus = np.mean([t[kind]["last3_per_stimulus"][j] for t in trials], axis=0)
+                lo, hi, _ = bootstrap_interval(per_stimulus)
+                k["last3_interval"][j] = [lo, hi]
+        if all("large" in t[kind] for t in trials):
+            k["large_mean"] = {j: float(np.mean([t[kind]["large"][j]["mean"] for t in trials])) for j in JOINTS}
+        n = min(len(t["curve"]["episode"]) for t in trials)
+        k["curve"] = {"episode": trials[0]["curve"]["episode"][:n],
+                      **{j: {"mean": np.mean([t[kind]["curve"][j][:n] for t in trials], axis=0).tolist(),
+                             "std": np.std([t[kind]["curve"][j][:n] for t in trials], axis=0).tolist()}
+                         for j in JOINTS}}
+        out[kind] = k
+    if all("large_test_sd_of_mean" in t for t in trials):
+        out["large_test_sd_of_mean"] = {j: [t["large_test_sd_of_mean"][j] for t in trials] for j in JOINTS}
+    return out
+
+
+def table(arms: list[dict]) -> str:
+    f = lambda d: " / ".join(f"{d[j]:.2f}" for j in JOINTS)  # noqa: E731
+    sd = lambda d: " / ".join(max((v for v in d[j] if v is not None), default=float("nan")).__format__(".2f")  # noqa: E731
+                              for j in JOINTS)
+    rows = ["| arm | weights | test at the end, 16 starts (4 starts) | mean of the last 3 tests [90 % interval] | "
+            "largest per-seed test-to-test sd | large test at the end | bursts per run (largest ratio) | episodes/s |",
+            "|---|---|---|---|---|---|---|---|"]
+    for a in arms:
+        for kind in ("tested", "raw"):
+            if kind not in a:
+                continue
+            k = a[kind]
+            interval = (" " + " / ".join(f"[{k['last3_interval'][j][0]:.2f}, {k['last3_interval'][j][1]:.2f}]"
+                                         for j in JOINTS)) if "last3_interval" in k else ""
+            rows.append(f"| {a['arm']} | {kind} | {f(k['last'])} ({f(k['last_4start'])}) | {f(k['last3'])}{interval} | "
+                        f"{sd(k['test_to_test_sd_per_seed'])} | {f(k['large_mean']) if 'large_mean' in k else '-'} | "
+                        f"{', '.join(map(str, a['bursts_per_run']))} ({max(a['magno_largest_block_ratio']):.1f}) | "
+                        f"{a['episodes_per_s']:.2f} |")
+    return "\n".join(rows) + "\n\nPan / tilt / vergence; mean over the arm's seeds.\n"
+
+
+def figure(arms: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), sharey=True, layout="constrained")
+    for a in arms:
+        for kind, style in (("tested", "-"), ("raw", ":")):
+            if kind not in a:
+                continue
+            c = a[kind]["curve"]
+            x = np.array(c["episode"])
+            for ax, j in zip(axes, JOINTS):
+                mean, std = np.array(c[j]["mean"]), np.array(c[j]["std"])
+                (line,) = ax.plot(x, mean, style, label=f"{a['arm']} ({kind})")
+                if kind == "tested":
+                    ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.12)
+    for ax, j in zip(axes, JOINTS):
+        ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+        ax.axhline(0.7, color="grey", lw=0.6, ls=":")
+        ax.set_yscale("log")
+        ax.set_title(f"{j}: periodic test (16 starts x 20 stimuli)")
+        ax.set_xlabel("episodes")
+    axes[0].set_ylabel("test error, mean over seeds (band: sd)")
+    axes[0].legend(fontsize=7)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("arms", type=Path, nargs="+")
+    parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--window", type=int, nargs=2, default=(3000, 5000))
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    arms = []
+    for arm in args.arms:
+        commit = (arm / "commit.txt").read_text().strip() if (arm / "commit.txt").is_file() else "unknown"
+        trials = []
+        for run_dir in sorted((arm / "trials").iterdir()):
+            if not (run_dir / "trial.json").is_file():
+                print(f"{run_dir.name}: not finished, left out")
+                continue
+            t = trial_summary(run_dir, tuple(args.window))
+            t["commit"] = commit
+            t["machine"] = json.loads((run_dir / "trial.json").read_text()).get("machine")
+            (args.out / f"{arm.name}-s{t['seed']}.json").write_text(json.dumps(t, indent=1) + "\n")
+            trials.append(t)
+        if trials:
+            arms.append({**arm_summary(arm.name, trials), "commit": commit,
+                         "cpu": trials[0]["machine"]["cpu"] if trials[0].get("machine") else "unknown"})
+    (args.out / "summary.json").write_text(json.dumps(arms, indent=1) + "\n")
+    text = table(arms)
+    (args.out / "table.md").write_text(text)
+    figure(arms, args.out / "curves.png")
+    print(text)
+    print("wrote", args.out)
+
+
+if __name__ == "__main__":
+    main()
