@@ -56,8 +56,8 @@ class Push:
     rewards: np.ndarray
     """The episode's transitions (mirrored by the server so a restarted worker keeps its
     buffer; in learner mode, the learner's own replay buffer for that worker)."""
-    summary: dict[str, float] = field(default_factory=dict)
-    """The episode's numbers for monitoring: errors/, rewards/, losses/, perf/."""
+    summary: dict[str, Any] = field(default_factory=dict)
+    """The episode's numbers for monitoring: errors/, rewards/, losses/, perf/, episode/ (its crop a string)."""
     batch: tuple[np.ndarray, np.ndarray] | None = None
     """Learner mode: the batch the worker drew from its own seeded stream, as
     ReplayBuffer.draw gives it (distinct slots, counts), after adding this episode."""
@@ -154,7 +154,7 @@ prefixes large_test, test_raw, large_test_raw)."""
 class WorkerStatus:
     index: int
     state: str = "running"
-    """running, lost (no heartbeat for 60 s), removed (by a resize)."""
+    """running, lost (no heartbeat for 60 s), stopped (its last reply said stop), removed (by a resize)."""
     node_id: str = ""
     pid: int = 0
     episodes: int = 0

@@ -121,7 +121,8 @@ def _continues(config: Config, owner: str) -> bool:
 def absolute_paths(config: Config) -> Config:
     """Actors do not run in the launcher's working directory: give them absolute paths."""
     return config.replace(**{name: os.path.abspath(value) for name in ("run_dir", "resume", "stimuli", "storage",
-                                                                       "grpc_token_file")
+                                                                       "grpc_token_file", "grpc_tls_cert",
+                                                                       "grpc_tls_key")
                              if (value := getattr(config, name)) and not is_uri(value)})
 
 

@@ -110,11 +110,13 @@ def to_proto(status: Status, private: bool = True) -> pb.Status:
                                          for k, v in sorted(value.histogram.items(), key=lambda kv: int(kv[0])))
         elif f.name in ("latest_test", "latest_large_test"):
             getattr(msg, f.name).CopyFrom(_test(value))
-        elif f.message_type is not None and f.label != f.LABEL_REPEATED:
+        elif f.name == "last_checkpoint" and not private:  # its path names the run directory
+            msg.last_checkpoint.CopyFrom(_message(pb.CheckpointInfo, value, path="<set>" if value.path else ""))
+        elif f.message_type is not None and not f.is_repeated:
             getattr(msg, f.name).CopyFrom(_message(getattr(pb, f.message_type.name), value))
         elif f.message_type is not None:  # a map
             getattr(msg, f.name).update({k: v for k, v in value.items() if isinstance(v, (int, float, str))})
-        elif f.label == f.LABEL_REPEATED:
+        elif f.is_repeated:
             getattr(msg, f.name).extend(value)
         else:
             setattr(msg, f.name, value)
@@ -133,10 +135,13 @@ def _test(test: TestErrors) -> pb.TestErrors:
 
 
 def change_key(status: Status) -> tuple:
-    """What WatchStatus compares: everything but clocks and rolling means."""
+    """What WatchStatus compares: the run's state, counts, tests, checkpoint and errors (not
+    clocks and rolling means, which change with every poll)."""
     workers = tuple((i, w.state, w.episodes, w.restarts) for i, w in sorted(status.workers.items()))
     return (status.state, status.weight_version, status.episodes, str(status.updates_dropped), workers,
-            status.latest_test.episode, status.latest_large_test.episode, status.stop_reason)
+            status.latest_test.episode, status.latest_large_test.episode, status.stop_reason,
+            status.last_checkpoint.version, status.last_checkpoint.error, status.writer_error, status.storage_error,
+            status.error, status.workers_target, status.perturbation)
 
 
 class StatusServicer(pb_grpc.StatusServiceServicer):

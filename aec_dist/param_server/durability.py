@@ -17,8 +17,10 @@ from aec_dist.storage import RunStorage, Syncer
 
 class Durability:
     def __init__(self, config: Config, run_id: str, layout: list, state: Callable[[Any], tuple],
-                 restored: bool, version: int):
-        """state: turns a snapshot's applier part into (weights, Adam state, averaged weights)."""
+                 restored: bool, version: int, restarted: bool = False):
+        """state: turns a snapshot's applier part into (weights, Adam state, averaged weights).
+        restarted: Ray restarted this server; the storage was claimed at the run's start, and
+        is not taken back from a run that claimed it since (its uploads are refused instead)."""
         self.config, self.run_id, self.layout, self.state = config, run_id, layout, state
         self.path = Path(config.run_dir) / checkpoint.FILE_NAME
         self.last = {"path": str(self.path) if restored else "", "version": version,
@@ -28,7 +30,8 @@ class Durability:
         self.storage = RunStorage(config.storage) if config.storage else None
         if self.storage is not None:  # checked here too: this node may lack what the launcher's had (credentials)
             self.storage.check()
-            self.storage.claim(run_id)
+            if not restarted:
+                self.storage.claim(run_id)
         self.syncer = (Syncer(self.storage, Path(config.run_dir), config.storage_sync_s, run_id)
                        if self.storage is not None else None)
 
@@ -38,13 +41,17 @@ class Durability:
         with self._lock:
             if version < self.last["version"] and self.last["path"]:
                 return dict(self.last)  # a newer one is saved already
-            weights, adam, averaged = self.state(state)
-            ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
-                                         layout=self.layout, counters=counters, run_id=self.run_id, averaged=averaged)
             try:
+                weights, adam, averaged = self.state(state)  # sharded: gathered from the shards
+                ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
+                                             layout=self.layout, counters=counters, run_id=self.run_id,
+                                             averaged=averaged)
                 path = checkpoint.save(ckpt, self.path)
             except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
                 self.last["error"] = f"version {version} not saved: {e.strerror or e}"
+                return dict(self.last)
+            except Exception as e:  # noqa: BLE001 - a shard lost mid-gather: the previous checkpoint stands
+                self.last["error"] = f"version {version} not saved: {type(e).__name__}: {e}"
                 return dict(self.last)
             self.last = {"path": str(path), "version": version, "time": time.time()}
             if self.storage is not None:
@@ -58,6 +65,11 @@ class Durability:
     def refused(self, version: int, why: str) -> dict:
         """A checkpoint not written (the log is behind it): said, the last one stands."""
         self.last["error"] = f"version {version} not saved: {why}"
+        return dict(self.last)
+
+    def info(self) -> dict:
+        """The last checkpoint: a copy (dict() of a dict is one step under the GIL), not under
+        the save lock, which a save holds through its upload."""
         return dict(self.last)
 
     def storage_error(self) -> str:

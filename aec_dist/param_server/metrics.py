@@ -70,7 +70,7 @@ class RunMetrics:
         self._set_test()
 
     def on_test(self, stats: dict) -> None:
-        """stats: the periodic test's statistics per joint (evaluation.curve_stats)."""
+        """stats: the periodic test's statistics per joint (evaluation.summarise)."""
         self._test = {j: stats[j] for j in JOINTS}
         self._set_test()
 

@@ -1,4 +1,4 @@
-"""What the parameter server accepts (pure: no Ray): the staleness bound and the checks a
+"""What the parameter server accepts (Ray only to read shard refs): the staleness bound and the checks a
 push must pass before it is applied; each refusal is a DropReason, counted and logged."""
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ class Recorder:
         save: writes a checkpoint snapshot (the push thread's) once the log holds its step."""
         self.run_dir, self.save = run_dir, save
         log_path = run_dir / "metrics.jsonl"
-        self.rolled_back = truncate_jsonl(log_path, episodes)
+        truncate_jsonl(log_path, episodes)
         truncate_jsonl(run_dir / "tests.jsonl", episodes)
         self.history, self.logged_to = self._history_from_log(log_path)
         self._block: list[dict] = []
@@ -52,7 +52,8 @@ class Recorder:
         self.error = ""
         """Why records are waiting to be written ("" when none are): reported in the status."""
         self.view_error = ""
-        """The last failed TensorBoard or Ray-metrics write (a view: the run goes on)."""
+        """The last failed TensorBoard, Ray-metrics or checkpoint step after a record (the run goes on): in the
+        status's writer_error."""
         self._pending: collections.deque = collections.deque()  # records whose log write failed, in order
         self._lock = threading.Lock()  # history: the writer appends, status and curves read
         self._outbox: queue.Queue | None = None
@@ -90,7 +91,7 @@ class Recorder:
                 if len(self._block) == CURVE_BLOCK:
                     self.history["losses"].append(block_mean(self._block))
                     self._block = []
-        elif isinstance(item, TestRecord) and item.values:
+        elif isinstance(item, TestRecord) and (item.stats is not None or item.large):  # a test, not a mark
             with self._lock:
                 self.history["large_tests" if item.large else "tests"].append({"step": item.step, **item.values})
         if self._outbox is None:
@@ -134,19 +135,20 @@ class Recorder:
             try:
                 item = self._outbox.get(timeout=RETRY_S if self._pending else None)
             except queue.Empty:
-                self._flush_pending()
-                continue
+                item = False  # retry what waits
             if item is None:
                 break
-            if isinstance(item, threading.Event):  # a drain() marker: everything before it is handled
-                self._flush_pending()
-                item.set()
-                continue
             try:
-                self._write(item)
-            except Exception as e:  # noqa: BLE001 - a failed view must not stop the records after it
+                if item is False or isinstance(item, threading.Event):  # a drain() marker: all before it handled
+                    self._flush_pending()
+                else:
+                    self._write(item)
+            except Exception as e:  # noqa: BLE001 - the writer thread must outlive any one record
                 self.view_error = f"{type(e).__name__}: {e}"
                 print(f"parameter server: writing a record failed: {self.view_error}", file=sys.stderr, flush=True)
+            finally:
+                if isinstance(item, threading.Event):
+                    item.set()
 
     def _write(self, item: LogRecord) -> None:
         if self._pending:  # in order: nothing passes a record that waits
@@ -194,6 +196,7 @@ class Recorder:
                         self.test_runs.write(item.runs, item.step)
         except Exception as e:  # noqa: BLE001 - a view (TensorBoard, Prometheus) failing loses no record
             self.view_error = f"{type(e).__name__}: {e}"
+            print(f"parameter server: a view of the log failed: {self.view_error}", file=sys.stderr, flush=True)
         if isinstance(item, PushRecord) and item.checkpoint is not None:
             self.save(item.checkpoint)
 
@@ -201,6 +204,10 @@ class Recorder:
         if self._outbox is not None:
             self._outbox.put(None)
             self._writer.join(timeout=timeout)
+            if self._writer.is_alive():  # stuck on a write: the files stay its own (no second writer)
+                print(f"parameter server: the log writer did not finish within {timeout:g} s; "
+                      f"{self.backlog()} record(s) not written", file=sys.stderr, flush=True)
+                return
         self._flush_pending()
         if self._pending:
             print(f"parameter server: {len(self._pending)} record(s) could not be written: {self.error}",

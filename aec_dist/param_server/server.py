@@ -98,7 +98,7 @@ class ParameterServer:
         self.recent: collections.deque[dict] = collections.deque(maxlen=20)
         self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
         self.durability = Durability(config, run_id, self.layout, self.applier.state, restored=source is not None,
-                                     version=self.version)
+                                     version=self.version, restarted=restarted)
         self.recorder = Recorder(self.run_dir, run_id, self.counters["episodes"], restored=source is not None,
                                  tensorboard=config.tensorboard, save=self.durability.save, background=background_writes)
         self.log_gap = max(0, self.counters["episodes"] - self.recorder.logged_to) if source else 0
@@ -327,7 +327,7 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
                                                  "large_test"),
         staleness=Staleness(mean=sum(s * v for s, v in hist.items()) / total if total else 0.0,
                             max=max(hist) if hist else 0, bound=bound, histogram=hist),
-        last_checkpoint=CheckpointInfo(**server.durability.last), updated_at=now,
+        last_checkpoint=CheckpointInfo(**server.durability.info()), updated_at=now,
         server_incarnation=server.incarnation, server_restarts=counters["restarts"], server_node_id=server.node,
         server_pid=os.getpid(), workers_target=server.bound.workers, writer_backlog=server.recorder.backlog(),
         # Little's law: pushes waiting = their mean wait x the rate they are taken at

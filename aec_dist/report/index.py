@@ -32,7 +32,7 @@ def write_index(out: Path, figures: dict[str, str], results: dict, curves: dict,
         f"<!doctype html><html><head><meta charset='utf-8'><title>aec_dist evaluation</title></head><body>"
         f"<h1>aec_dist evaluation</h1><p>{html.escape(source)}; {test['n_stimuli']} test stimuli at "
         f"{test['distance']} m.</p><h2>Test error (after {test['iterations']} greedy iterations from "
-        f"errors -4, -2, 2, 4)</h2><table>{rows}</table>"
+        f"{len(test['starts'])} start errors, ±0.5 … ±4; mean over runs)</h2><table>{rows}</table>"
         + (f"<h2>Episodes to sub-pixel (first test from which all later ones are &lt; 1)</h2><ul>{sub}</ul>"
            if curves else "")
         + ("<h2>Recovery after each perturbation (test error pan / tilt / vergence)</h2><table><tr><th>seed</th>"

@@ -127,7 +127,7 @@ def token_path(config: Config) -> Path:
 
 
 def closing_code(outcome: Outcome, console: Console) -> int:
-    """1 for a run whose final checkpoint or last storage copy failed (said on stderr), else 0."""
+    """1 for a run whose final checkpoint, last storage copy or log failed (said on stderr), else 0."""
     code = 0
     if outcome.checkpoint.get("error"):
         console.error(f"the final checkpoint failed ({outcome.checkpoint['error']}); the one above is the last saved")

@@ -295,8 +295,8 @@ class Launcher:
 
         try:
             status = ray.get(self.server.status.remote(), timeout=10)
+            self._report_health(status)  # first: it marks the worker states the published status shows
             self.run.set(status=status, status_time=time.time())
-            self._report_health(status)
         except Exception:  # noqa: BLE001 - the run is ending (a crash loop included); the last status stands
             pass
 

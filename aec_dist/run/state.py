@@ -28,8 +28,8 @@ class CrashLoop(RuntimeError):
 class WorkerHealth:
     """Events about the workers, one line each, from successive worker tables.
 
-    The parameter server's WorkerStatus table: state ("running", or "lost" after
-    HEARTBEAT_LOST_S of silence), node, pid, restarts, restored transitions, heartbeat
+    The parameter server's WorkerStatus table: state ("running", "stopped", "removed", or
+    "lost" after HEARTBEAT_LOST_S of silence), node, pid, restarts, restored transitions, heartbeat
     age. A node that died is reported at once, even when Ray restarted the worker
     elsewhere before this poll saw it (every node a worker ran on is remembered)."""
 
