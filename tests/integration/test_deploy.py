@@ -26,9 +26,7 @@ from tests.ray_helpers import (
     wait_for,
 )
 
-pytestmark = pytest.mark.ray
-
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 IMAGE = re.search(r"-t (\S+) \.", (DEPLOY / "Dockerfile").read_text()).group(1)
 

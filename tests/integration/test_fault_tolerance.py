@@ -16,8 +16,6 @@ from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import read_jsonl
 from tests.ray_helpers import Output, attached_cluster, start_launch, tiny, wait_for
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture(scope="module")
 def cluster():

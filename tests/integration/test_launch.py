@@ -14,8 +14,6 @@ from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
 from tests.ray_helpers import launch, tiny
 
-pytestmark = pytest.mark.ray
-
 
 def test_embedded_run_to_completion(tmp_path):
     flags = [f for f in tiny() if f != "--no-tensorboard"]

@@ -12,7 +12,6 @@ import signal
 import cv2
 import grpc
 import numpy as np
-import pytest
 from skimage import data
 
 from aec_dist.learner import checkpoint
@@ -20,8 +19,6 @@ from aec_dist.logs import read_jsonl
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import descendants, grpc_address, grpc_status, launch, start_launch, tiny, wait_for
-
-pytestmark = pytest.mark.ray
 
 
 def applied_steps(run_dir):

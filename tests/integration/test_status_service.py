@@ -26,8 +26,6 @@ from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import attached_cluster, free_port, grpc_address, launch, start_launch, tiny, wait_for
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture(scope="module")
 def cluster():
@@ -244,7 +242,7 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
                  rewards=np.zeros((1, 3), np.float32))
     assert ray.get(server.push.remote(Push(worker=0, base=tag, gradient=np.zeros(3, np.float32), **empty))).reason \
         == "malformed"
-    dashboard = json.loads((Path(__file__).parent.parent / "deploy" / "grafana" / "aec_dist.json").read_text())
+    dashboard = json.loads((Path(__file__).resolve().parents[2] / "deploy" / "grafana" / "aec_dist.json").read_text())
     queried = {name for p in dashboard["panels"] for t in p["targets"] for name in re.findall(r"ray_aec_\w+", t["expr"])}
     assert len(queried) >= 8 and len({p["title"] for p in dashboard["panels"]}) == len(dashboard["panels"])
     text = wait_for(lambda: (t := urllib.request.urlopen(request, timeout=10).read().decode())
@@ -259,7 +257,7 @@ def test_staleness_buckets_read_by_a_client_that_is_not_python(run):
         pytest.skip("Node.js is not installed: the non-Python client cannot run")
     status = wait_for(lambda: (st := run["stub"].GetStatus(pb.GetStatusRequest())).staleness.buckets and st, 60,
                       what="applied gradients")
-    out = subprocess.run([node, str(Path(__file__).parent / "clients" / "staleness_buckets.js")],
+    out = subprocess.run([node, str(Path(__file__).resolve().parents[1] / "clients" / "staleness_buckets.js")],
                          input=status.SerializeToString(), capture_output=True, check=True)
     buckets = json.loads(out.stdout)
     assert buckets == [{"staleness": b.staleness, "count": b.count} for b in status.staleness.buckets]

@@ -13,8 +13,6 @@ from aec_dist.logs import read_jsonl
 from aec_dist.storage import RunStorage, StorageError
 from tests.ray_helpers import free_port, launch, tiny
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture(scope="module")
 def s3_uri():

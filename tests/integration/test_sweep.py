@@ -15,8 +15,6 @@ from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, group_key
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import EMBEDDED, grpc_status, wait_for
 
-pytestmark = pytest.mark.ray
-
 
 def test_seeds_grid_and_trial_names():
     assert sweep.parse_seeds("1-3,8,2") == [1, 2, 3, 8]

@@ -127,6 +127,6 @@ def test_the_configuration_page_is_generated_from_the_current_dataclass():
 
     from aec_dist.config import markdown
 
-    page = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+    page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
     assert page.read_text() == markdown(), "docs/configuration.md is stale: python -m aec_dist.config > " \
                                            "docs/configuration.md"

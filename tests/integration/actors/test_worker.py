@@ -10,8 +10,6 @@ from aec_dist.actors.worker import SimulatorWorker
 from aec_dist.config import Config
 from aec_dist.param_server import server as ps
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture(scope="module")
 def local_ray():

@@ -12,8 +12,6 @@ import ray
 
 from tests.ray_helpers import attached_cluster
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture(scope="module")
 def cluster():

@@ -15,8 +15,6 @@ from aec_dist.logs import read_jsonl
 from aec_dist.param_server import server as ps
 from tests.ray_helpers import wait_for
 
-pytestmark = pytest.mark.ray
-
 
 @pytest.fixture()
 def server(local_ray, tmp_path):

@@ -15,8 +15,6 @@ from aec_dist.param_server import server as ps
 from aec_dist.param_server.shard import network_parts, shard_spans
 from aec_dist.param_server.wire import fetch_weights
 
-pytestmark = pytest.mark.ray
-
 N = AECNet().n_params
 EMPTY = dict(magno=np.zeros((1, 2, 12, 32, 32), np.uint8), actions=np.zeros((1, 3), np.int64),
              rewards=np.zeros((1, 3), np.float32))

@@ -10,8 +10,6 @@ from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import ACTIONS, fixation_vergence_px
 from aec_dist.sim.perturb import NOMINAL, Perturbation, PerturbationError, Schedule
 
-pytestmark = pytest.mark.ray
-
 ZERO = int(np.flatnonzero(ACTIONS == 0)[0])
 PLUS_2 = int(np.flatnonzero(ACTIONS == 2)[0])
 
