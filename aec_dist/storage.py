@@ -159,6 +159,8 @@ class Syncer:
         try:
             self.storage.upload_logs(self.run_dir, self.run_id)
             self.error = ""
+        except StorageError as e:  # says what and where already
+            self.error = str(e)
         except Exception as e:  # noqa: BLE001 - reported in the status; the run goes on
             self.error = f"{type(e).__name__}: {e}"
 
