@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -129,14 +129,6 @@ class TestRecord(LogRecord):
     """A periodic test's statistics per joint (evaluation.summarise): the Ray metrics' gauges."""
     runs: dict[str, Any] | None = None
     """Every run's error, for tests.jsonl."""
-
-
-class WeightSource(Protocol):
-    def latest(self) -> tuple[WeightsTag, list]: ...
-
-
-class GradientSink(Protocol):
-    def push(self, push: Push) -> PushReply: ...
 
 
 CURVE_BLOCK = 50

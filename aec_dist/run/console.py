@@ -64,8 +64,8 @@ class Console:
                      "(the curves have a gap there)" if status.log_gap else ""))
 
     # --- while it trains ---
-    def progress(self, status: Status, every_s: float, elapsed: float, first_episodes: int, force: bool = False) -> None:
-        if force or time.time() - self._last_progress >= every_s:
+    def progress(self, status: Status, every_s: float, elapsed: float, first_episodes: int) -> None:
+        if time.time() - self._last_progress >= every_s:
             self._last_progress = time.time()
             self.line(progress_line(status, elapsed, first_episodes))
 
