@@ -5,6 +5,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import grpc
 import pytest
@@ -80,14 +81,22 @@ def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path
     assert "continue with: python -m aec_dist.sweep --resume" in out
     assert not (second / TRIAL_FILE).exists(), "the second trial was to be interrupted mid-run"
     kept = {p: p.stat().st_mtime_ns for p in first.iterdir()}
+    saved, interrupted = checkpoint.load(second).counters["episodes"], time.time()
 
     resumed = subprocess.run([*cmd, "--resume", str(sweep_dir)], cwd=tmp_path, capture_output=True, text=True,
                              timeout=300)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert {p: p.stat().st_mtime_ns for p in first.iterdir()} == kept  # not redone, not touched
     assert "trial reward-new_seed-2: status on grpc://" in resumed.stdout
-    # (the trial's own run line does not reach the sweep's stdout through Tune: its resumption
-    # is shown by the finished summary below and the untouched first trial above)
+    # the second trial continued from its checkpoint: its first episodes were logged before the
+    # interrupt, and the resumed run logged only episodes after the checkpoint's (from scratch,
+    # it would log episode 1 again)
+    episodes = [json.loads(line) for line in (second / "metrics.jsonl").read_text().splitlines()]
+    episodes = [(r["step"], r["time"]) for r in episodes if "episode/texture" in r]
+    assert len({step for step, _ in episodes}) == len(episodes), "an episode was logged twice"
+    assert 1 in {step for step, t in episodes if t < interrupted}
+    assert all(step > saved for step, t in episodes if t > interrupted)
+    assert any(t > interrupted for _, t in episodes), "the resumed trial logged no episode"
     assert "trial reward-new_seed-1:" not in resumed.stdout
     summary = json.loads((sweep_dir / "summary.json").read_text())
     assert [(t["config"]["seed"], t["config"]["reward"], t["finished"]) for t in summary["trials"]] == [
