@@ -94,13 +94,13 @@ class Config:
     """Torch intra-op threads per process (each Ray worker asks for one CPU)."""
 
     # --- evaluation (SPEC §9) ---
-    eval_every: int = 500
-    """Run the SPEC §9 test error every this many episodes (0 = only at the end)."""
+    eval_every: int = 1000
+    """Run the SPEC §9 test error every this many episodes (0: only at the end; its cost: docs/evaluation.md)."""
     eval_distance: float = 2.0
     """Screen distance of all evaluations, metres."""
     eval_stimuli: int = 20
     """Test stimuli of the periodic test (each from the paper's 16 start errors per joint)."""
-    eval_large_every: int = 2500
+    eval_large_every: int = 0
     """Every this many episodes, and at the end, the test runs on eval_large_stimuli stimuli (0: only at the end)."""
     eval_large_stimuli: int = 100
     """Test stimuli of the large test (its first eval_stimuli give that test's periodic value too)."""
@@ -315,7 +315,8 @@ def build_parser(prog: str, description: str, fields: list[str] | None = None) -
             groups[section] = parser.add_argument_group(section)
         flag, hint = "--" + f.name.replace("_", "-"), hints[f.name]
         kwargs: dict[str, Any] = dict(dest=f.name, default=argparse.SUPPRESS,
-                                      help=f"{docs.get(f.name, '')} (default: {f.default!r})")
+                                      # argparse %-formats help: a docstring's "%" stays a "%"
+                                      help=f"{docs.get(f.name, '')} (default: {f.default!r})".replace("%", "%%"))
         if hint is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(hint) is Literal:

@@ -6,8 +6,9 @@ single-process one, and compare the two.
 Writes benchmarks/results/learning/dist-<name>.json: the test-error curve, when each
 joint first gets and stays below 1 (episodes and wall time), updates/s, staleness mean
 and max, where a worker cycle's time went in the run (medians of the workers' own
-`perf/...` records, which include waiting for a core) and the evaluations' share of the
-wall time, and the speed-up over the single-process trainer for the same episodes.
+`perf/...` records, which include waiting for a core), the evaluations' share of the
+wall time (while one ran) and of the compute (their CPU seconds), and the speed-up over
+the single-process trainer for the same episodes.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aec_dist.interfaces import DropReason
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import machine
@@ -44,6 +46,22 @@ def where_time_went(applied: list[dict], tests: list[dict], wall_s: float, large
         out[name] = {"count": len(evals), "mean_s": float(np.mean(evals)) if evals else None,
                      "running_share_of_wall": sum(evals) / wall_s}
     return out
+
+
+def compute_share(applied: list[dict], tests: list[dict]) -> dict | None:
+    """What the tests cost: their evaluators' CPU seconds (every test of the run, the final
+    ones included) over those plus the workers' (the parameter server's are left out, so
+    this overstates the share a little). On a machine the run keeps busy this is the share
+    of the wall time the tests take; the running share above overstates it, since a test
+    runs beside training on shared cores. None for logs from before perf/eval_cpu_s."""
+    cpu = [t["perf/eval_cpu_s"] for t in tests if t.get("perf/eval_cpu_s")]
+    if not cpu:
+        return None
+    workers = sum(r.get("perf/cycle_cpu_s", 0.0) for r in applied)
+    large = [t["perf/eval_cpu_s"] for t in tests if t.get("perf/eval_cpu_s") and t.get("eval/large")]
+    return {"tests": len(cpu), "eval_cpu_s": float(sum(cpu)), "large_cpu_s": float(sum(large)),
+            "workers_cpu_s": float(workers), "share": float(sum(cpu) / (sum(cpu) + workers)),
+            "per_episode_worker_cpu_s": workers / max(1, len(applied))}
 
 
 def main() -> None:
@@ -73,9 +91,9 @@ def main() -> None:
         "updates_per_s": len(applied) / (end - start),
         "staleness": {"mean": float(staleness.mean()), "max": int(staleness.max()),
                       "histogram": {int(k): int(v) for k, v in zip(*np.unique(staleness, return_counts=True))}},
-        "dropped": {r: sum(1 for x in records if x.get("reason") == r) for r in
-                    ("stale", "nonfinite", "too_large", "restart", "budget", "malformed")},
+        "dropped": {r.value: sum(1 for x in records if x.get("reason") == r) for r in DropReason},
         **where_time_went(applied, in_run, end - start, large),
+        "compute": compute_share(applied, [r for r in records if "perf/eval_s" in r]),
         "all_joints_below_1_at_wall_s": wall.get(below) if below is not None else None,
         "first_staying_below_1_wall_s": {j: (wall.get(e) if e is not None else None)
                                          for j, e in summary["first_staying_below_1"].items()},
@@ -105,6 +123,11 @@ def main() -> None:
           + ", ".join(f"{k} {v:.0f}" for k, v in result["cycle_ms_median"].items())
           + f"; {evals['count']} periodic tests, running {evals['running_share_of_wall']:.0%} of the wall time; "
           f"{result['large_tests']['count']} large tests, {result['large_tests']['running_share_of_wall']:.0%}")
+    if result["compute"]:
+        cpu = result["compute"]
+        print(f"tests' share of the run's compute (CPU s, workers + evaluators): {cpu['share']:.1%} "
+              f"({cpu['tests']} tests {cpu['eval_cpu_s']:.0f} s, of which large {cpu['large_cpu_s']:.0f} s; "
+              f"workers {cpu['workers_cpu_s']:.0f} s)")
     print("final test error: " + "  ".join(f"{j} {c[j][-1]:.2f}" for j in JOINTS))
     print("first staying below 1 (episode): " + "  ".join(f"{j} {b[j]}" for j in JOINTS) + f"  all {below}"
           + (f" at {result['all_joints_below_1_at_wall_s'] / 60:.1f} min" if below is not None else ""))

@@ -16,7 +16,7 @@ import torch
 
 from aec_dist.config import Config
 from aec_dist.learner.agent import Agent
-from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error
+from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, labelled, split_first, test_error
 from aec_dist.learner.networks import AECNet
 from aec_dist.param_server.wire import FETCH_LOST, fetch_weights
 from aec_dist.sim.env import BinocularHeadEnv
@@ -40,7 +40,22 @@ class Evaluator:
         periodic test (eval_stimuli stimuli) or a large one (eval_large_stimuli). With
         --ema-decay the averaged weights are the tested policy, and (--eval-raw) the raw
         ones are tested beside them."""
-        start = time.perf_counter()
+        result = self._test(large)
+        ray.get(self.server.report_test.remote(result))
+        return result
+
+    def evaluate_final(self) -> dict[str, dict]:
+        """The final tests: the large one, and the periodic one taken from its first
+        eval_stimuli stimuli (the same runs: testing them again would repeat them exactly).
+        Both reported, the periodic first; {"periodic": ..., "large": ...}."""
+        large = self._test(large=True, periodic_too=True)
+        periodic = large.pop("periodic")
+        ray.get(self.server.report_test.remote(periodic))
+        ray.get(self.server.report_test.remote(large))
+        return {"periodic": periodic, "large": large}
+
+    def _test(self, large: bool, periodic_too: bool = False) -> dict:
+        start, cpu_start = time.perf_counter(), time.process_time()
         cfg = self.config
         episode = ray.get(self.server.status.remote()).episodes
         perturbation = self.schedule.index_at(episode)  # the head as the workers have it now
@@ -60,14 +75,16 @@ class Evaluator:
                     time.sleep(FETCH_RETRY_S)  # server publishes anew
             else:
                 raise RuntimeError(f"the {kind} weights could not be fetched {FETCH_RETRIES} times in a row")
-            results[kind] = test_error(self.env, self.agent, n_stimuli=n, distance=cfg.eval_distance)
+            results[kind] = test_error(self.env, self.agent, n_stimuli=n, distance=cfg.eval_distance,
+                                       first=cfg.eval_stimuli if periodic_too else 0)
             results[kind]["version"] = tag.version
-        kind, *_ = results
-        result = {**results[kind], "weights": kind, "large": large, "episode": episode,
-                  "seconds": time.perf_counter() - start, "perturbation": perturbation}
-        if kind != "raw" and "raw" in results:
-            result["raw"] = results["raw"]
-        ray.get(self.server.report_test.remote(result))
+        # the periodic test from the large one's runs costs nothing more: its seconds are the large test's
+        results, periodic = split_first(results, episode=episode, perturbation=perturbation, seconds=0.0,
+                                        cpu_seconds=0.0)
+        result = labelled(results, large=large, episode=episode, perturbation=perturbation,
+                          seconds=time.perf_counter() - start, cpu_seconds=time.process_time() - cpu_start)
+        if periodic is not None:
+            result["periodic"] = periodic
         return result
 
 

@@ -105,14 +105,25 @@ def summarise(final: np.ndarray, starts: tuple[float, ...]) -> dict:
 
 
 def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, distance: float = 2.0,
-               iterations: int = 10, starts: tuple[float, ...] = PAPER_STARTS, progress: Progress = None) -> dict:
+               iterations: int = 10, starts: tuple[float, ...] = PAPER_STARTS, progress: Progress = None,
+               first: int = 0) -> dict:
     """The test error (SPEC §9): per joint, the absolute error after `iterations` greedy
     iterations from every start error on each of the first n_stimuli test stimuli (px for
     vergence, px/iteration for pan and tilt; sub-pixel: all < 1). result[joint] is the
     paper's statistic (the mean over starts and stimuli), result["stats"][joint] its
     median, fraction within 1, bootstrap interval and the 4-start value, result["final"]
-    [joint][start][stimulus] every run's error."""
+    [joint][start][stimulus] every run's error. With first > 0, result["first"] is the
+    same test on the first `first` stimuli, from the same runs: a large test gives the
+    periodic one's value without running it again (every run is deterministic)."""
     runs = _runs(env, agent, starts, n_stimuli, distance, iterations, progress)
+    result = _result(runs, starts, n_stimuli, distance, iterations)
+    if first:
+        k = min(first, n_stimuli)
+        result["first"] = _result({j: [row[:k] for row in runs[j]] for j in JOINTS}, starts, k, distance, iterations)
+    return result
+
+
+def _result(runs: dict, starts: tuple[float, ...], n_stimuli: int, distance: float, iterations: int) -> dict:
     result: dict = {"starts": list(starts), "n_stimuli": n_stimuli, "distance": distance, "iterations": iterations,
                     "stats": {}, "final": {}}
     fours = [i for i, s in enumerate(starts) if abs(s) == 4]
@@ -127,6 +138,24 @@ def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, dist
             "from_4_within_1": (trajectories[fours] < 1).mean(axis=(0, 1)).tolist() if fours else []}
         result[joint] = result["stats"][joint]["mean"]
     return result
+
+
+def labelled(results: dict[str, dict], **labels) -> dict:
+    """One evaluation's result: the tested weights' test ("averaged" with --ema-decay, else
+    "raw"), the raw weights' beside it under "raw", and the labels."""
+    kind, *_ = results
+    result = {**results[kind], "weights": kind, **labels}
+    if kind != "raw" and "raw" in results:
+        result["raw"] = results["raw"]
+    return result
+
+
+def split_first(results: dict[str, dict], **labels) -> tuple[dict[str, dict], dict | None]:
+    """Take test_error(first=...)'s "first" out of each weight set's result: (results without
+    it, the labelled periodic result from the same runs, or None without "first")."""
+    firsts = {kind: {**r.pop("first"), **({"version": r["version"]} if "version" in r else {})}
+              for kind, r in results.items() if "first" in r}
+    return results, labelled(firsts, large=False, **labels) if firsts else None
 
 
 def test_record(result: dict) -> dict[str, float]:

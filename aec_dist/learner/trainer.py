@@ -16,8 +16,8 @@ import torch
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
-from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, test_error, test_record
-from aec_dist.learner.networks import AECNet, init_weights
+from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, labelled, split_first, test_error, test_record
+from aec_dist.learner.networks import init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor
 from aec_dist.logs import Logger
@@ -71,25 +71,21 @@ class Trainer:
         metrics.update({"perf/episode_s": t1 - t0, "perf/update_s": t2 - t1})
         return metrics
 
-    def evaluate(self, progress: Callable[[int, int], None] | None = None, large: bool = False) -> dict:
+    def evaluate(self, progress: Callable[[int, int], None] | None = None, large: bool = False,
+                 periodic_too: bool = False) -> dict:
         """The test of the tested policy (the averaged weights with --ema-decay; the raw ones
-        beside them with --eval-raw), as the distributed evaluator reports it."""
+        beside them with --eval-raw), as the distributed evaluator reports it; with
+        periodic_too (a large test), result["periodic"] is the periodic test from its runs."""
         cfg = self.config
         n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
-        tested = {}
-        if self.average is not None:
-            net = AECNet()
-            net.set_flat(self.average.avg)
-            tested["averaged"] = test_error(self.eval_env, Agent(net), n_stimuli=n, distance=cfg.eval_distance,
-                                            progress=progress)
-        if self.average is None or cfg.eval_raw:
-            tested["raw"] = test_error(self.eval_env, self.agent, n_stimuli=n, distance=cfg.eval_distance,
-                                       progress=progress)
-        kind, *_ = tested
-        self.last_test = {**tested[kind], "weights": kind, "large": large, "episode": self.episodes,
-                          "version": self.version}
-        if kind != "raw" and "raw" in tested:
-            self.last_test["raw"] = tested["raw"]
+        agents = ([("averaged", Agent.from_weights(self.average.avg))] if self.average is not None else []) + (
+            [("raw", self.agent)] if self.average is None or cfg.eval_raw else [])
+        tested = {kind: test_error(self.eval_env, agent, n_stimuli=n, distance=cfg.eval_distance, progress=progress,
+                                   first=cfg.eval_stimuli if periodic_too else 0) for kind, agent in agents}
+        tested, periodic = split_first(tested, episode=self.episodes, version=self.version)
+        self.last_test = labelled(tested, large=large, episode=self.episodes, version=self.version)
+        if periodic is not None:
+            self.last_test["periodic"] = periodic
         return self.last_test
 
     def run(self, episodes: int | None = None, progress: bool = True) -> dict | None:
@@ -114,18 +110,18 @@ class Trainer:
                       f"ae parvo {metrics['losses/ae_parvo']:.4f} magno {metrics['losses/ae_magno']:.4f}  "
                       f"test@{test.get('episode', '-')} " + " ".join(f"{j} {test.get(j, float('nan')):.2f}" for j in JOINTS),
                       flush=True)
-        if total:
-            self._log_test()
+        if total:  # the final periodic test comes from the large one's runs
             self._log_test(large=True)
         return self.last_test
 
     def _log_test(self, large: bool = False) -> None:
         t = time.perf_counter()
-        test = self.evaluate(large=large)
-        values = test_record(test)
-        values["perf/eval_s"] = time.perf_counter() - t
+        test = self.evaluate(large=large, periodic_too=large)
+        periodic = test.pop("periodic", None)
         if self.logger:
-            self.logger.write(values, self.episodes)
+            if periodic is not None:
+                self.logger.write({**test_record(periodic), "perf/eval_s": 0.0}, self.episodes)
+            self.logger.write({**test_record(test), "perf/eval_s": time.perf_counter() - t}, self.episodes)
 
     # --- checkpoints ---
     def checkpoint(self) -> checkpoint.Checkpoint:

@@ -104,7 +104,8 @@ class Recorder:
         large = bool(result.get("large"))
         values: dict[str, Any] = test_record(result)
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
-                       "perf/eval_s": result.get("seconds", 0.0), "eval/perturbation": result.get("perturbation", -1),
+                       "perf/eval_s": result.get("seconds", 0.0), "perf/eval_cpu_s": result.get("cpu_seconds", 0.0),
+                       "eval/perturbation": result.get("perturbation", -1),
                        "eval/large": int(large), "eval/stimuli": result["n_stimuli"],
                        "eval/weights": result.get("weights", "raw")})
         runs = {"weights": result.get("weights", "raw"), "large": large, "starts": result["starts"],

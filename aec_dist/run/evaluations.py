@@ -44,8 +44,8 @@ class Evaluations:
 
     def final(self, evaluate: bool, wait_s: float) -> dict[str, dict] | None:
         """After training: let the tests in flight end (wait_s if not evaluating), then, to
-        evaluate, the last periodic test and the large one side by side ({kind: result};
-        raises RayError or TimeoutError if they fail)."""
+        evaluate, the large test, the last periodic one taken from its first stimuli
+        ({kind: result}; raises RayError or TimeoutError if they fail)."""
         import ray
 
         timeout = final_eval_timeout(self.config)
@@ -54,8 +54,7 @@ class Evaluations:
             ray.wait(pending, num_returns=len(pending), timeout=timeout if evaluate else wait_s)
         if not evaluate:
             return None
-        finals = {kind: actor.evaluate.remote(large=kind == "large") for kind, actor in self.actors.items()}
-        return {kind: ray.get(ref, timeout=timeout) for kind, ref in finals.items()}
+        return ray.get(self.actors["large"].evaluate_final.remote(), timeout=timeout)
 
     def shutdown(self) -> None:
         import ray

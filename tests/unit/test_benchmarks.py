@@ -4,7 +4,7 @@ import pytest
 
 from benchmarks.learner import update_gflop
 from benchmarks.learning import first_staying_below
-from benchmarks.run_summary import where_time_went
+from benchmarks.run_summary import compute_share, where_time_went
 
 
 def test_update_flop_count_matches_spec():
@@ -25,6 +25,16 @@ def test_where_a_runs_time_went():
     out = where_time_went(applied, tests, wall_s=120.0)
     assert out["cycle_ms_median"] == pytest.approx({"simulator": 60.0, "gradient": 200.0, "cycle, CPU time": 200.0})
     assert out["evaluations"] == {"count": 2, "mean_s": 15.0, "running_share_of_wall": 0.25}
+
+
+def test_the_tests_share_of_the_compute_counts_cpu_seconds_not_overlap():
+    applied = [{"perf/cycle_cpu_s": 2.0}] * 40  # 80 s of worker CPU
+    tests = [{"perf/eval_s": 60.0, "perf/eval_cpu_s": 15.0},  # ran 60 s beside training, used 15 s of CPU
+             {"perf/eval_s": 30.0, "perf/eval_cpu_s": 5.0, "eval/large": 1}]
+    out = compute_share(applied, tests)
+    assert out["share"] == pytest.approx(20 / 100) and out["large_cpu_s"] == 5.0 and out["tests"] == 2
+    assert out["per_episode_worker_cpu_s"] == pytest.approx(2.0)
+    assert compute_share(applied, [{"perf/eval_s": 60.0}]) is None  # a log from before eval CPU was recorded
 
 
 def test_bursts_are_runs_of_blocks_above_twice_their_running_median():

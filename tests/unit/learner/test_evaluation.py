@@ -118,6 +118,17 @@ def test_evaluation_is_deterministic(env):
     assert evaluation.test_error(env, agent, n_stimuli=1) == evaluation.test_error(env, agent, n_stimuli=1)
 
 
+def test_a_large_tests_first_stimuli_are_the_periodic_test(env):
+    """The final periodic test is read off the large one's runs: it must be the test itself."""
+    agent = Agent(init_weights(3)[0])
+    large = evaluation.test_error(env, agent, n_stimuli=2, first=1, starts=evaluation.SPEC_STARTS)
+    periodic = evaluation.test_error(env, agent, n_stimuli=1, starts=evaluation.SPEC_STARTS)
+    assert large.pop("first") == periodic and large["n_stimuli"] == 2
+    results, first = evaluation.split_first({"raw": {**large, "first": periodic}}, episode=7)
+    assert "first" not in results["raw"] and first["n_stimuli"] == 1 and first["weights"] == "raw"
+    assert (first["large"], first["episode"]) == (False, 7)
+
+
 def sequential_test_error(env, agent, n_stimuli):
     """The protocol played one episode at a time, one look per iteration (as before the
     lockstep evaluation): the reference the batched evaluation must equal."""
