@@ -22,6 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+MAX_WORKERS = 10_000
+"""The most workers a run may be resized to."""
+
 
 class ConfigError(ValueError):
     """A configuration value is out of range or of the wrong kind."""

@@ -229,8 +229,10 @@ def _run(config: Config, console: Console) -> int:
     # The status service comes first: a taken port fails the launch before anything starts.
     try:
         token = resolve_token(config.run_dir, config.grpc_token, config.grpc_token_file)
-    except OSError as e:
-        console.error(f"cannot read --grpc-token-file {config.grpc_token_file}: {e.strerror}")
+    except OSError as e:  # reading the given token file, or writing <run dir>/grpc_token
+        reading = config.grpc_token_file and str(e.filename) == str(config.grpc_token_file)
+        console.error(f"cannot read --grpc-token-file {config.grpc_token_file}: {e.strerror}" if reading
+                      else f"cannot write the run's token to {e.filename}: {e.strerror} (check --run-dir)")
         return 2
     try:
         grpc_server, grpc_address = serve_status(launcher, config, token)
@@ -248,7 +250,7 @@ def _run(config: Config, console: Console) -> int:
 
     try:
         console.started(how, ray.cluster_resources().get("CPU", 0), grpc_address, token_path(config), dashboard)
-        for warning in (staleness_warning(config.max_staleness, config.workers), plaintext_warning(config)):
+        for warning in (staleness_warning(config.max_staleness, config.workers, config.mode), plaintext_warning(config)):
             if warning:
                 console.line(warning)
         outcome = train(launcher, console)

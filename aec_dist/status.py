@@ -21,7 +21,9 @@ from pathlib import Path
 import grpc
 from google.protobuf.json_format import MessageToDict
 
+from aec_dist.config import MAX_WORKERS
 from aec_dist.sim.head import JOINTS
+from aec_dist.status_service import MIN_INTERVAL_S, TOKEN_ENV
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 
@@ -92,12 +94,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="change the run's number of workers to N (needs the token)")
     parser.add_argument("--token-file", default="", help="the run's token (<run dir>/grpc_token), for control calls "
                         "and, given, for reads (their whole config; a --grpc-read-token run needs it); else "
-                        "$AEC_GRPC_TOKEN")
+                        f"${TOKEN_ENV}")
     parser.add_argument("--tls-ca", default="", metavar="PEM",
                         help="connect over TLS, trusting this certificate (a run with --grpc-tls-cert)")
     args = parser.parse_args(argv)
-    if args.interval < 0 or 0 < args.interval < 0.1:
-        parser.error("--interval must be 0 (on change) or >= 0.1")
+    if args.interval < 0 or 0 < args.interval < MIN_INTERVAL_S:
+        parser.error(f"--interval must be 0 (on change) or >= {MIN_INTERVAL_S}")
     if args.resize is not None:
         return resize(args, parser)
     token = read_token(args, parser, required=False)
@@ -125,11 +127,11 @@ def main(argv: list[str] | None = None) -> int:
 def read_token(args: argparse.Namespace, parser: argparse.ArgumentParser, required: bool) -> str:
     try:
         token = (Path(args.token_file).read_text().strip() if args.token_file
-                 else os.environ.get("AEC_GRPC_TOKEN", ""))
+                 else os.environ.get(TOKEN_ENV, ""))
     except OSError as e:
         parser.error(f"cannot read --token-file {args.token_file}: {e.strerror}")
     if required and not token:
-        parser.error("--resize needs the run's token: --token-file <run dir>/grpc_token, or $AEC_GRPC_TOKEN")
+        parser.error(f"--resize needs the run's token: --token-file <run dir>/grpc_token, or ${TOKEN_ENV}")
     return token
 
 
@@ -148,8 +150,8 @@ RESIZE_MARGIN_S = 90.0
 
 
 def resize(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    if not 1 <= args.resize <= 10_000:
-        parser.error(f"--resize must be in [1, 10000], got {args.resize}")
+    if not 1 <= args.resize <= MAX_WORKERS:
+        parser.error(f"--resize must be in [1, {MAX_WORKERS}], got {args.resize}")
     metadata = [("authorization", f"Bearer {read_token(args, parser, required=True)}")]
     with channel_for(args, parser) as channel:
         stub = pb_grpc.StatusServiceStub(channel)

@@ -154,6 +154,11 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
         self._control = ThreadPoolExecutor(2, thread_name_prefix="grpc-control")
         self._reads = ThreadPoolExecutor(2, thread_name_prefix="grpc-reads")
 
+    def close(self) -> None:
+        """End the call pools' threads (once the server has stopped, no call is left for them)."""
+        for pool in (self._control, self._reads):
+            pool.shutdown(wait=False, cancel_futures=True)
+
     def _authorised(self, context) -> bool:
         given = dict(context.invocation_metadata()).get("authorization", "")
         return hmac.compare_digest(given.encode(), self._token)
@@ -315,7 +320,8 @@ class StatusServer:
 
     async def _start(self) -> None:
         server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
-        server.add_generic_rpc_handlers((_handlers(StatusServicer(self.run, self.token, self.read_token)),))
+        self._servicer = StatusServicer(self.run, self.token, self.read_token)
+        server.add_generic_rpc_handlers((_handlers(self._servicer),))
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, server)
         for name in ("", SERVICE):
@@ -349,3 +355,4 @@ class StatusServer:
         finally:
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(timeout=grace + 5)
+            self._servicer.close()

@@ -32,6 +32,7 @@ from aec_dist.learner.evaluation import bootstrap_interval
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS
+from benchmarks.noise_floor import test_to_test_sd
 
 OUT = RESULTS / "steady"
 BLOCK = 50
@@ -119,9 +120,8 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
              "last_4start": {j: periodic[-1][f"{prefix}{j}_4start"] for j in JOINTS},
              "last3": {j: float(np.mean([r[f"{prefix}{j}"] for r in periodic[-3:]])) for j in JOINTS},
              "last3_4start": {j: float(np.mean([r[f"{prefix}{j}_4start"] for r in periodic[-3:]])) for j in JOINTS}}
-        in_window = [r for r in periodic if window[0] <= r["step"] <= window[1]]
-        k["test_to_test_sd"] = {j: float(np.diff([r[f"{prefix}{j}"] for r in in_window]).std(ddof=1))
-                                if len(in_window) >= 3 else None for j in JOINTS}
+        sd = test_to_test_sd(run_dir, window, prefix)
+        k["test_to_test_sd"] = {j: sd[j] for j in JOINTS}
         last3 = [runs[r["step"]] for r in periodic[-3:] if r["step"] in runs and final_key in runs[r["step"]]]
         if last3:  # each stimulus's mean over starts and the last 3 tests
             k["last3_per_stimulus"] = {j: np.mean([np.abs(np.array(t[final_key][j])).mean(axis=0) for t in last3],

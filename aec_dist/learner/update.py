@@ -303,8 +303,8 @@ def _folded(net: AECNet) -> dict[str, FoldedAutoencoder]:
     return cache[1]
 
 
-def pathway_loss(recon_loss: dict[str, torch.Tensor], pathway: str) -> torch.Tensor:
-    """l of SPEC §6: the mean over the pathway's two scales."""
+def pathway_loss(recon_loss: dict, pathway: str):
+    """l of SPEC §6: the mean over the pathway's two scales (tensors, or the floats logged)."""
     return (recon_loss[f"{pathway}_fine"] + recon_loss[f"{pathway}_coarse"]) / 2
 
 
@@ -436,8 +436,8 @@ def compute_gradients(net: AECNet, batch: dict[str, np.ndarray], precision: str 
             # by name: a parameter the kernel does not know has no gradient, and the flat vector fails loudly
             grad_of.update(zip((net.ae[name].get_parameter(n) for n in FUSED_PARAMETERS), grads))
             codes[pathway].append(torch.cat(code_chunks[name]).reshape(b, GRID * GRID, -1))
-        metrics[f"losses/ae_{pathway}"] = (metrics[f"losses/ae_{pathway}_fine"]
-                                           + metrics[f"losses/ae_{pathway}_coarse"]) / 2
+        metrics[f"losses/ae_{pathway}"] = pathway_loss(
+            {f"{pathway}_{scale}": metrics[f"losses/ae_{pathway}_{scale}"] for scale in SCALES}, pathway)
     # the critics' products in the compute dtype too (the codes already are)
     critic = critic_losses(net, codes, actions, rewards, draws, huber_delta, dtype == torch.bfloat16)
     metrics.update({f"losses/critic_{joint}": float(loss.detach()) for joint, loss in critic.items()})

@@ -35,9 +35,10 @@ def check_staleness_bound(max_staleness: int, workers: int, mode: str = "gradien
             f"{2 * workers}" + (" (0, the synchronous mode, is for 1 worker)" if max_staleness == 0 else ""))
 
 
-def staleness_warning(max_staleness: int, workers: int) -> str:
-    """A warning for a bound that will drop some gradients in a normal run ("" if none)."""
-    if max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
+def staleness_warning(max_staleness: int, workers: int, mode: str = "gradients") -> str:
+    """A warning for a bound that will drop some gradients in a normal run ("" if none; in
+    learner mode there are no gradients to drop)."""
+    if mode == "gradients" and max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
         return (f"warning: max_staleness {max_staleness} is below 2*workers = {2 * workers}: expect some gradients "
                 f"dropped as stale (the default, -1, is 3*workers+8 = {3 * workers + 8})")
     return ""

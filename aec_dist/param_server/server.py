@@ -76,10 +76,9 @@ class ParameterServer:
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DropReason},
                          "restarts": 0}
         restarted = _restarted_by_ray()
-        source = restore_source(self.ckpt_path, run_id, resume)
+        source, ckpt = restore_source(self.ckpt_path, run_id, resume, self.layout)
         self.restored_from, averaged = str(source or ""), None
-        if source is not None:
-            ckpt = checkpoint.load(source, expected_layout=self.layout)
+        if ckpt is not None:
             flat, self.version, averaged = ckpt.weights, ckpt.version, ckpt.averaged
             adam.load_state_dict(ckpt.adam)
             self.counters.update(ckpt.counters)
@@ -340,14 +339,21 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
         log_gap=server.log_gap, started=server.started)
 
 
-def restore_source(ckpt_path: Path, run_id: str, resume: str) -> Path | None:
-    """What to continue from: this run's own checkpoint (after a crash), else the --resume
-    one. A checkpoint in the run directory that cannot be read (corrupt, a failing disk, no
-    memory to load it) raises CheckpointError: taking it for another run's and starting
-    over would silently lose the run's progress."""
-    if ckpt_path.is_file() and checkpoint.load(ckpt_path).run_id == run_id:
-        return ckpt_path
-    return checkpoint.resolve(resume) if resume else None
+def restore_source(ckpt_path: Path, run_id: str, resume: str, layout: list
+                   ) -> tuple[Path | None, checkpoint.Checkpoint | None]:
+    """What to continue from, loaded once: this run's own checkpoint (after a crash), else
+    the --resume one, else (None, None). A checkpoint in the run directory that cannot be
+    read (corrupt, a failing disk, no memory to load it) raises CheckpointError: taking it
+    for another run's and starting over would silently lose the run's progress; so does
+    one written by a different network."""
+    if ckpt_path.is_file():
+        own = checkpoint.load(ckpt_path)
+        if own.run_id == run_id:
+            return ckpt_path, checkpoint.load(ckpt_path, expected_layout=layout) if own.layout != layout else own
+    if not resume:
+        return None, None
+    path = checkpoint.resolve(resume)
+    return path, checkpoint.load(path, expected_layout=layout)
 
 
 def actor_name(run_id: str) -> str:

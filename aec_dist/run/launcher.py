@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from aec_dist.config import Config, ConfigError, worker_cpus
+from aec_dist.config import MAX_WORKERS, Config, ConfigError, worker_cpus
 from aec_dist.interfaces import Status
 from aec_dist.param_server.mirrors import mirror_bytes
 from aec_dist.param_server.policy import check_staleness_bound, staleness_bound, staleness_warning
@@ -25,7 +25,13 @@ STOP_TIMEOUT_S = 20.0
 """After a stop request, workers get this long to finish their episode before being killed."""
 STATUS_TIMEOUT_S = 60.0
 CHECKPOINT_TIMEOUT_S = 120.0
-MAX_WORKERS = 10_000
+
+
+def node_resource(node_id: str, name: str) -> float:
+    """A node's total of one Ray resource (0 if it has none, or the node is gone)."""
+    import ray
+
+    return next((n["Resources"].get(name, 0) for n in ray.nodes() if n["NodeID"] == node_id), 0)
 
 
 class LaunchError(RuntimeError):
@@ -59,7 +65,7 @@ def with_learner_device(config: Config, node_gpus: float | None = None) -> Confi
         import ray
 
         node = ray.get_runtime_context().get_node_id()
-        node_gpus = next((n["Resources"].get("GPU", 0) for n in ray.nodes() if n["NodeID"] == node), 0)
+        node_gpus = node_resource(node, "GPU")
     cuda = torch.cuda.is_available()
     if config.learner_device == "cuda" and not (node_gpus >= 1 and cuda):
         raise LaunchError("--learner-device cuda: " + (
@@ -105,9 +111,8 @@ class Launcher:
                               f"--cpus-per-worker, or on an autoscaling cluster --wait-for-nodes)")
         node = ray.get_runtime_context().get_node_id()
         if cfg.mode == "learner":
-            memory = next((n["Resources"].get("memory", 0) for n in ray.nodes() if n["NodeID"] == node), 0)
             try:
-                check_learner_memory(cfg, cfg.workers, memory)
+                check_learner_memory(cfg, cfg.workers, node_resource(node, "memory"))
             except ConfigError as e:
                 raise LaunchError(str(e)) from None
         name = server.actor_name(self.run_id)
@@ -154,11 +159,7 @@ class Launcher:
         try:
             check_staleness_bound(self.config.max_staleness, count, self.config.mode)
             if self.config.mode == "learner":
-                import ray
-
-                memory = next((n["Resources"].get("memory", 0) for n in ray.nodes()
-                               if n["NodeID"] == self.run.status.server_node_id), 0)
-                check_learner_memory(self.config, count, memory)
+                check_learner_memory(self.config, count, node_resource(self.run.status.server_node_id, "memory"))
         except ConfigError as e:
             raise ResizeError(str(e)) from None
         with self._resize_lock:  # one resize at a time; polls go on while it waits for CPUs
@@ -190,7 +191,7 @@ class Launcher:
                 self.pool.release(reserved)
             raise
         bound = staleness_bound(self.config.max_staleness, count)
-        warning = staleness_warning(self.config.max_staleness, count)
+        warning = staleness_warning(self.config.max_staleness, count, self.config.mode)
         self.events.append(f"resize: {before} -> {count} workers" + (f", added {added}" if added else "")
                            + (f", removing {removed} after their push in flight" if removed else "")
                            + f"; staleness bound {bound}" + (f"  {warning}" if warning else ""))

@@ -99,6 +99,7 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
     (["--workers", "0"], 2, "workers must be > 0"),
     (["--shards", "9"], 2, "shards must be in 1..7"),
     (["--reward", "newest"], 2, "invalid choice"),
+    (["--grpc-token-file", "no-such-token"], 2, "no-such-token: No such file or directory"),
 ])
 def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):
     (tmp_path / "empty").mkdir()

@@ -36,6 +36,7 @@ def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
 def test_a_bound_below_twice_the_workers_warns():
     assert "expect some gradients dropped as stale" in staleness_warning(10, 12)
     assert staleness_warning(-1, 12) == staleness_warning(24, 12) == staleness_warning(0, 1) == ""
+    assert staleness_warning(10, 12, mode="learner") == ""  # learner mode drops no gradient as stale
 
 
 
