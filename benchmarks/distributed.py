@@ -10,7 +10,9 @@
 (e) bytes moved per update: gradient and transitions in, weights out;
 (h) --mode learner with 1 worker (its learner takes the other core) against --mode
     gradients with 1 and 2 workers, and the learner's updates/s alone: how many
-    simulator workers one learner can feed.
+    simulator workers one learner can feed;
+(i) with --paper-replay only: the paper's 12 workers sharing the cores (--cpus-per-worker
+    cores/12) against 2 workers.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ def process_cpu_s() -> dict[str, float]:
     return out
 
 
-def launch_rate(workers: int, seconds: float, eval_every: int = 0, mode: str = "gradients") -> dict:
+def launch_rate(workers: int, seconds: float, eval_every: int = 0, mode: str = "gradients",
+                cpus_per_worker: float = 1.0) -> dict:
     """Run a real launch, stop it with SIGINT, read the rate off its log's steady window;
     with eval_every, also the CPU seconds of each of its evaluations (/proc)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -78,7 +81,8 @@ def launch_rate(workers: int, seconds: float, eval_every: int = 0, mode: str = "
         proc = subprocess.Popen(
             [sys.executable, "-m", "aec_dist.launch", "--address", "local", "--workers", str(workers), "--episodes", "0",
              "--eval-every", str(eval_every), "--no-tensorboard", "--log-every", "1000", "--run-dir", str(run),
-             "--grpc-address", "127.0.0.1:0", "--mode", mode], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             "--grpc-address", "127.0.0.1:0", "--mode", mode, "--cpus-per-worker", str(cpus_per_worker)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         log = run / "metrics.jsonl"
         deadline = time.time() + 180
         while not log.is_file() and time.time() < deadline and proc.poll() is None:
@@ -198,10 +202,35 @@ def run(seconds: float = 60.0) -> dict:
     }
 
 
+def paper_replay(seconds: float) -> dict:
+    """(i) The paper's 12 workers (12 replay buffers) on this machine's cores, each reserving
+    cores/12 CPUs, against 2 workers of 1 CPU: episodes/s, staleness, and each worker's rate."""
+    cores = os.cpu_count() or 1
+    share = int(cores / 12 * 10_000) / 10_000  # rounded down: 12 shares must fit the cores
+    out = {}
+    for workers, cpus in ((2, 1.0), (12, share)):
+        print(f"  launch, {workers} workers of {cpus:g} CPU (~{WARMUP_S + seconds:.0f} s) ...", flush=True)
+        out[str(workers)] = launch_rate(workers, seconds, cpus_per_worker=cpus)
+    return {"seconds": seconds, "cores": cores, "launch": out,
+            "ratio_12_vs_2": out["12"]["episodes_per_s"] / out["2"]["episodes_per_s"]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--paper-replay", action="store_true",
+                        help="only (i): 12 workers sharing the cores against 2 (writes distributed-12.json)")
     args = parser.parse_args()
+    if args.paper_replay:
+        r = paper_replay(args.seconds)
+        for w in ("2", "12"):
+            one = r["launch"][w]
+            print(f"launch, {w} workers on {r['cores']} cores: {one['episodes_per_s']:.2f} episodes/s; staleness mean "
+                  f"{one['staleness_mean']:.2f} max {one['staleness_max']}; per worker "
+                  f"{np.mean(list(one['per_worker_pushes_per_s'].values())):.3f} episodes/s")
+        print(f"12 workers vs 2: {r['ratio_12_vs_2']:.2f}x the episodes/s (baseline: 2 workers, same run)")
+        print("wrote", write_result("distributed-12", r))
+        return
     r = run(args.seconds)
     print(f"single-process trainer (2 threads): {r['single_process_episodes_per_s']:.2f} episodes/s (baseline)")
     for w in ("1", "2"):
