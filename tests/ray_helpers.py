@@ -88,7 +88,8 @@ class Cluster:
                       f"--include-dashboard={'true' if dashboard else 'false'}", "--disable-usage-stats",
                       f"--metrics-export-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}",
                       f"--ray-client-server-port={free_port()}")
-        if out.returncode != 0:
+        if out.returncode != 0:  # (a start that timed out can leave its GCS and daemons running)
+            self.stop()
             raise RuntimeError(f"ray start failed:\n{out.stdout}\n{out.stderr}")
         self.address = re.search(r"ray start --address='([^']+)'", out.stdout + out.stderr).group(1)
 
