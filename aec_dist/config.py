@@ -87,7 +87,7 @@ class Config:
     """Learning rates over the updates: constant (the paper), or decaying to lr_final x the start at --episodes."""
     lr_final: float = 0.1
     """With a decaying lr_schedule: the final learning rates as a fraction of ae_lr and critic_lr."""
-    ema_decay: float = 0.0
+    ema_decay: float = 0.999
     """Polyak averaging for the tested (greedy) policy: avg = d*avg + (1-d)*weights per update (0: off); acting stays raw."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """Autoencoder gradient arithmetic: auto = bf16 where the CPU has native bf16 (AMX, AVX512-BF16), else fp32."""
@@ -107,8 +107,8 @@ class Config:
     """Every this many episodes, and at the end, the test runs on eval_large_stimuli stimuli (0: only at the end)."""
     eval_large_stimuli: int = 100
     """Test stimuli of the large test (its first eval_stimuli give that test's periodic value too)."""
-    eval_raw: bool = True
-    """With ema_decay: test the raw weights too, beside the averaged ones (a second test each time)."""
+    eval_raw: bool = False
+    """With ema_decay: test the raw weights too, beside the averaged ones (a second test each time: twice the cost)."""
 
     # --- distributed (SPEC §8) ---
     workers: int = 2

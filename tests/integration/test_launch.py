@@ -22,7 +22,7 @@ def test_embedded_run_to_completion(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "started an embedded local Ray" in out.stdout
     # the final test is the large one, with its interval (one stimulus x the paper's 16 starts here)
-    assert re.search(r"^final test error \(large test: 1 stimuli x 16 starts, raw weights; 90 % interval\): pan "
+    assert re.search(r"^final test error \(large test: 1 stimuli x 16 starts, averaged weights; 90 % interval\): pan "
                      r"\d+\.\d+ \[\d+\.\d\d, \d+\.\d\d\]", out.stdout, re.M), out.stdout
     # quiet: nothing from gRPC's C core, no deprecation warnings; progress with elapsed time and ETA
     combined = out.stdout + out.stderr
@@ -41,6 +41,8 @@ def test_embedded_run_to_completion(tmp_path):
     assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
     large = [r for r in records if "errors/large_test_vergence" in r]
     assert [r["step"] for r in large] == [24] and large[0]["eval/large"] == 1  # the final large test
+    # each test's cost is logged; the final periodic test is read off the large one's runs: no cost of its own
+    assert tests[0]["perf/eval_cpu_s"] > 0 and large[0]["perf/eval_cpu_s"] > 0 and tests[-1]["perf/eval_cpu_s"] == 0
     assert all(0 <= r["errors/test_pan_ci_lo"] <= r["errors/test_pan"] <= r["errors/test_pan_ci_hi"] for r in tests)
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["config"]["workers"] == 2

@@ -61,7 +61,8 @@ def test_json_equals_the_protocol_functions(run_dir, report):
 
     ckpt = checkpoint.load(run_dir)
     config = ckpt.config.replace(eval_stimuli=2, eval_large_stimuli=2)
-    agent, env = Agent.from_weights(ckpt.weights), BinocularHeadEnv(config)
+    assert ckpt.averaged is not None  # the default run tests its averaged weights: the report does too
+    agent, env = Agent.from_weights(ckpt.averaged), BinocularHeadEnv(config)
     try:
         assert json.loads((report / "controlled_error_set.json").read_text()) == \
             json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=2)))

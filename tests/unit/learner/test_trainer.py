@@ -42,7 +42,7 @@ def test_run_logs_losses_errors_and_speed(tmp_path):
 
 def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tmp_path):
     logger = run_logger(tmp_path, tensorboard=False)
-    trainer = Trainer(Config(seed=2, ema_decay=0.9, **TINY), logger)
+    trainer = Trainer(Config(seed=2, ema_decay=0.9, eval_raw=True, **TINY), logger)
     try:
         trainer.run(episodes=4, progress=False)
         ckpt = trainer.checkpoint()
