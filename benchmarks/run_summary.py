@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aec_dist.config import Config
 from aec_dist.interfaces import DropReason
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
@@ -64,6 +65,20 @@ def compute_share(applied: list[dict], tests: list[dict]) -> dict | None:
             "per_episode_worker_cpu_s": workers / max(1, len(applied))}
 
 
+def schedule_share(periodic_cpu_s: float, worker_cpu_s_per_episode: float, config: Config) -> float:
+    """The tests' share of a run's compute at config's schedule, from one periodic test's CPU
+    seconds (one weight set) and the workers' CPU seconds per episode: the periodic tests
+    before config.episodes, the large ones every eval_large_every before it and the final
+    one (eval_large_stimuli / eval_stimuli periodic tests' worth each; the final periodic
+    value is read off it), for one weight set or two with --eval-raw."""
+    n = config.episodes
+    periodic = len(range(config.eval_every, n, config.eval_every)) if config.eval_every else 0
+    large = (len(range(config.eval_large_every, n, config.eval_large_every)) if config.eval_large_every else 0) + 1
+    weight_sets = 2 if config.ema_decay and config.eval_raw else 1
+    tests = (periodic + large * config.eval_large_stimuli / config.eval_stimuli) * periodic_cpu_s * weight_sets
+    return tests / (tests + n * worker_cpu_s_per_episode)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir", type=Path)
@@ -99,6 +114,14 @@ def main() -> None:
                                          for j, e in summary["first_staying_below_1"].items()},
         **summary,
     }
+    periodic_cpu = [t["perf/eval_cpu_s"] for t in tests if t.get("perf/eval_cpu_s")]  # (the final one costs 0)
+    if result["compute"] and periodic_cpu:
+        config = Config.from_dict(run["config"])
+        sets = 2 if config.ema_decay and config.eval_raw else 1  # per weight set, per the default's stimuli
+        result["compute"]["periodic_cpu_s"] = (float(np.median(periodic_cpu)) / sets
+                                               * Config().eval_stimuli / config.eval_stimuli)
+        result["compute"]["default_schedule_share"] = schedule_share(
+            result["compute"]["periodic_cpu_s"], result["compute"]["per_episode_worker_cpu_s"], Config())
     if args.baseline.is_file():
         base = json.loads(args.baseline.read_text())
         base_log = Path("runs") / f"bench-{args.baseline.stem}" / "metrics.jsonl"
@@ -128,6 +151,10 @@ def main() -> None:
         print(f"tests' share of the run's compute (CPU s, workers + evaluators): {cpu['share']:.1%} "
               f"({cpu['tests']} tests {cpu['eval_cpu_s']:.0f} s, of which large {cpu['large_cpu_s']:.0f} s; "
               f"workers {cpu['workers_cpu_s']:.0f} s)")
+        if cpu.get("default_schedule_share") is not None:
+            print(f"at the default schedule, from this run's periodic tests ({cpu['periodic_cpu_s']:.0f} CPU s each, "
+                  f"per weight set and {Config().eval_stimuli} stimuli) and its workers' CPU per episode: "
+                  f"{cpu['default_schedule_share']:.1%} of a default {Config().episodes}-episode run's compute")
     print("final test error: " + "  ".join(f"{j} {c[j][-1]:.2f}" for j in JOINTS))
     print("first staying below 1 (episode): " + "  ".join(f"{j} {b[j]}" for j in JOINTS) + f"  all {below}"
           + (f" at {result['all_joints_below_1_at_wall_s'] / 60:.1f} min" if below is not None else ""))

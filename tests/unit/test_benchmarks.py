@@ -2,9 +2,10 @@
 
 import pytest
 
+from aec_dist.config import Config
 from benchmarks.learner import update_gflop
 from benchmarks.learning import first_staying_below
-from benchmarks.run_summary import compute_share, where_time_went
+from benchmarks.run_summary import compute_share, schedule_share, where_time_went
 
 
 def test_update_flop_count_matches_spec():
@@ -35,6 +36,14 @@ def test_the_tests_share_of_the_compute_counts_cpu_seconds_not_overlap():
     assert out["share"] == pytest.approx(20 / 100) and out["large_cpu_s"] == 5.0 and out["tests"] == 2
     assert out["per_episode_worker_cpu_s"] == pytest.approx(2.0)
     assert compute_share(applied, [{"perf/eval_s": 60.0}]) is None  # a log from before eval CPU was recorded
+
+
+def test_the_default_schedule_costs_fourteen_periodic_tests():
+    # 9 periodic tests (1 000 ... 9 000) and the final large one (100 / 20 = 5 periodic tests' worth)
+    assert schedule_share(104.0, 0.834, Config()) == pytest.approx(14 * 104 / (14 * 104 + 10_000 * 0.834))
+    every_500 = Config(eval_every=500, eval_large_every=2500)  # 19 + (3 + 1) x 5
+    assert schedule_share(1.0, 1.0, every_500) == pytest.approx(39 / (39 + 10_000))
+    assert schedule_share(1.0, 1.0, Config(eval_raw=True)) == pytest.approx(28 / (28 + 10_000))  # two weight sets
 
 
 def test_bursts_are_runs_of_blocks_above_twice_their_running_median():
