@@ -81,7 +81,8 @@ def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every:
     t0 = time.time()
     cmd = [sys.executable, "-m", "aec_dist.launch", "--address", "local", "--resume", str(run_dir),
            "--run-dir", str(target), "--seed", str(seed), "--episodes", str(start + after),
-           "--eval-every", str(eval_every), "--no-tensorboard", "--log-every", "60", "--grpc-address", "127.0.0.1:0"]
+           "--eval-every", str(eval_every), "--no-tensorboard", "--log-every", "60", "--grpc-address", "127.0.0.1:0",
+           "--ema-decay", "0"]  # the raw weights' recovery, as frozen() tests them (averaged ones lag ~1 000 updates)
     if perturbation:
         cmd += ["--perturb", f"{start}:{perturbation}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3 * 3600)

@@ -4,8 +4,8 @@
                                 [--window 3000 5000] [--episodes 5000]
 
 An arm is a `python -m aec_dist.sweep` directory (3 seeds x 5 000 episodes of one setting,
-the periodic test every 500, with --ema-decay its raw weights tested beside the averaged
-ones); its code commit is read from ARM/commit.txt. Per trial, from its metrics.jsonl and
+the periodic test every 500, with --ema-decay --eval-raw its raw weights tested beside the
+averaged ones); its code commit is read from ARM/commit.txt. Per trial, from its metrics.jsonl and
 tests.jsonl:
 - the periodic test at the last tested episode and the mean of the last 3 tests, per
   joint, on the paper's 16-start statistic and the 4-start one, for the tested (averaged)

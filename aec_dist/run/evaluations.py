@@ -1,6 +1,6 @@
 """A run's tests, driver side: two evaluators (the periodic tests of the curve, and the large
 ones, each on its own actor so a long large test never delays the curve), their schedules,
-the test in flight of each, and the final tests side by side."""
+the test in flight of each, and the final tests (the large one, the periodic value read off it)."""
 
 from __future__ import annotations
 
