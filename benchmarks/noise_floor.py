@@ -62,10 +62,10 @@ def floor(final: dict[str, np.ndarray], starts: tuple[float, ...], subset: int) 
     return out
 
 
-def test_to_test_sd(run_dir: Path, window: tuple[int, int], prefix: str = "errors/test_") -> dict:
+def test_to_test_sd(records: list[dict], window: tuple[int, int], prefix: str = "errors/test_") -> dict:
     """Per joint: the sd of consecutive differences of the periodic test within the window
-    of episodes (None where fewer than 3 tests fall in it)."""
-    tests = [r for r in read_jsonl(run_dir / "metrics.jsonl") if f"{prefix}pan" in r
+    of episodes (None where fewer than 3 tests fall in it); `records` are a run's metrics.jsonl."""
+    tests = [r for r in records if f"{prefix}pan" in r
              and window[0] <= r["step"] <= window[1]]
     out = {}
     for j in JOINTS:
@@ -86,7 +86,7 @@ def from_log(args: argparse.Namespace) -> None:
               "weights": "raw" if key == "raw_final" else last.get("weights", "raw"),
               "stimuli": int(final["pan"].shape[1]), "subset": args.subset, "starts": len(last["starts"]),
               "floor": floor(final, tuple(last["starts"]), args.subset),
-              "run_test_to_test": test_to_test_sd(args.checkpoint, tuple(args.window),
+              "run_test_to_test": test_to_test_sd(list(read_jsonl(args.checkpoint / "metrics.jsonl")), tuple(args.window),
                                                   "errors/test_raw_" if key == "raw_final" else "errors/test_")}
     report(result, args.subset)
 
@@ -142,9 +142,10 @@ def main() -> None:
               "floor": floor({j: np.array(test["final"][j]) for j in JOINTS}, tuple(test["starts"]), args.subset)}
     run_dir = args.checkpoint if args.checkpoint.is_dir() else args.checkpoint.parent
     if (run_dir / "metrics.jsonl").is_file():
-        result["run_test_to_test"] = test_to_test_sd(run_dir, tuple(args.window))
+        records = list(read_jsonl(run_dir / "metrics.jsonl"))
+        result["run_test_to_test"] = test_to_test_sd(records, tuple(args.window))
         if averaged:
-            result["run_test_to_test_raw"] = test_to_test_sd(run_dir, tuple(args.window), "errors/test_raw_")
+            result["run_test_to_test_raw"] = test_to_test_sd(records, tuple(args.window), "errors/test_raw_")
     print(f"tested in {result['test_s']:.0f} s")
     report(result, args.subset)
 

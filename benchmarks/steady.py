@@ -1,7 +1,7 @@
 """The steadiness arms (issue 27): each arm a sweep of seeds, compared on one table and figure.
 
     python -m benchmarks.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out benchmarks/results/steady]
-                                [--window 3000 5000] [--episodes 5000]
+                                [--window 3000 5000]
 
 An arm is a `python -m aec_dist.sweep` directory (3 seeds x 5 000 episodes of one setting,
 the periodic test every 500, with --ema-decay --eval-raw its raw weights tested beside the
@@ -120,7 +120,7 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
              "last_4start": {j: periodic[-1][f"{prefix}{j}_4start"] for j in JOINTS},
              "last3": {j: float(np.mean([r[f"{prefix}{j}"] for r in periodic[-3:]])) for j in JOINTS},
              "last3_4start": {j: float(np.mean([r[f"{prefix}{j}_4start"] for r in periodic[-3:]])) for j in JOINTS}}
-        sd = test_to_test_sd(run_dir, window, prefix)
+        sd = test_to_test_sd(records, window, prefix)
         k["test_to_test_sd"] = {j: sd[j] for j in JOINTS}
         last3 = [runs[r["step"]] for r in periodic[-3:] if r["step"] in runs and final_key in runs[r["step"]]]
         if last3:  # each stimulus's mean over starts and the last 3 tests

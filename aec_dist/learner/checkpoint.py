@@ -103,6 +103,14 @@ def resolve(path: str | Path) -> Path:
     return path
 
 
+def check_layout(layout: list, expected_layout: list, path: str | Path) -> None:
+    """Raises CheckpointError when a checkpoint's tensors are not this network's."""
+    if list(layout) != list(expected_layout):
+        n = sum(int(np.prod(s)) for _, s in layout)
+        raise CheckpointError(f"{path} was written by a different network "
+                              f"({len(layout)} tensors, {n} parameters) than this one")
+
+
 def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | None = None) -> Checkpoint:
     path = resolve(path)
     try:
@@ -127,9 +135,8 @@ def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | 
     n = sum(int(np.prod(s)) for _, s in layout)
     if weights.dtype != torch.float32 or weights.shape != (n,) or m.shape != (n,) or v.shape != (n,):
         raise CheckpointError(f"{path}: tensor shapes do not match its layout ({n} parameters)")
-    if expected_layout is not None and layout != list(expected_layout):
-        raise CheckpointError(f"{path} was written by a different network "
-                              f"({len(layout)} tensors, {n} parameters) than this one")
+    if expected_layout is not None:
+        check_layout(layout, expected_layout, path)
     if not torch.isfinite(weights).all():
         raise CheckpointError(f"{path} holds non-finite weights")
     averaged = payload.get("averaged")

@@ -349,7 +349,8 @@ def restore_source(ckpt_path: Path, run_id: str, resume: str, layout: list
     if ckpt_path.is_file():
         own = checkpoint.load(ckpt_path)
         if own.run_id == run_id:
-            return ckpt_path, checkpoint.load(ckpt_path, expected_layout=layout) if own.layout != layout else own
+            checkpoint.check_layout(own.layout, layout, ckpt_path)
+            return ckpt_path, own
     if not resume:
         return None, None
     path = checkpoint.resolve(resume)

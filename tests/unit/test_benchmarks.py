@@ -73,3 +73,18 @@ def test_the_noise_floor_of_a_many_stimulus_test():
     assert out["pan"]["sd_of_20_stimulus_mean"] == pytest.approx(expected, rel=0.1)
     assert out["pan"]["sd_of_mean"] == pytest.approx(per_stimulus.std(ddof=1) / 10, rel=0.15)
     assert out["pan"]["mean"] == pytest.approx(final["pan"].mean())
+
+
+def test_test_to_test_sd_is_the_sd_of_consecutive_differences_in_the_window():
+    import numpy as np
+
+    from benchmarks.noise_floor import test_to_test_sd
+
+    pan = [1.0, 0.8, 0.9, 0.5, 0.7, 0.6]
+    records = [{"step": 500 * (i + 1), "errors/test_pan": v, "errors/test_tilt": v, "errors/test_vergence": 2 * v}
+               for i, v in enumerate(pan)] + [{"step": 100, "losses/ae_magno": 1.0}]  # not a test: ignored
+    sd = test_to_test_sd(records, (1500, 3000))
+    assert sd["tests"] == 4 and sd["window"] == [1500, 3000]
+    assert sd["pan"] == pytest.approx(np.diff(pan[2:]).std(ddof=1))
+    assert sd["vergence"] == pytest.approx(2 * sd["pan"])
+    assert test_to_test_sd(records, (2500, 3000))["pan"] is None  # two tests: no sd of differences
