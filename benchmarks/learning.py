@@ -25,7 +25,7 @@ from aec_dist.interfaces import CURVE_BLOCK
 from aec_dist.learner.trainer import Trainer
 from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import JsonlLogger, read_jsonl
-from aec_dist.report.curves import first_staying_below
+from aec_dist.report.curves import episodes_to_subpixel
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS, machine
 
@@ -44,10 +44,9 @@ def summarise(log: Path) -> dict:
     train_curve = {"episode": [b[-1]["step"] for b in blocks]}
     for k in keys:
         train_curve[k] = [float(np.mean([r[k] for r in b])) for b in blocks]
-    below = {j: first_staying_below(curve["episode"], curve[j]) for j in JOINTS}
-    all_below = first_staying_below(curve["episode"], [max(v) for v in zip(*(curve[j] for j in JOINTS))])
-    return {"test_curve": curve, "train_curve": train_curve, "first_staying_below_1": below,
-            "all_joints_first_staying_below_1": all_below}
+    below = episodes_to_subpixel({"test_episode": curve["episode"], **{f"test_{j}": curve[j] for j in JOINTS}})
+    return {"test_curve": curve, "train_curve": train_curve, "first_staying_below_1": {j: below[j] for j in JOINTS},
+            "all_joints_first_staying_below_1": below["all"]}
 
 
 def train(argv: list[str]) -> None:

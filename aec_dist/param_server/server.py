@@ -189,7 +189,7 @@ class ParameterServer:
                          stop=done, perturbation=record.perturbation)
 
     def _budget_reached(self) -> bool:
-        return bool(self.config.episodes and self.counters["episodes"] >= self.config.episodes)
+        return budget_reached(self.config, self.counters["episodes"])
 
     def _mark_change(self, episodes: int) -> None:
         """Log a --perturb change that takes effect at this episode count, once (the report
@@ -305,6 +305,11 @@ class ParameterServer:
         return self.durability.close()
 
 
+def budget_reached(config: Config, episodes: int) -> bool:
+    """Whether the run's --episodes are done (0: no budget, it runs until stopped)."""
+    return bool(config.episodes and episodes >= config.episodes)
+
+
 def assemble_status(server: ParameterServer, now: float, hist: dict, recent: list, counters: dict, version: int,
                     workers: dict, throughput: dict, bound: int) -> Status:
     """The server's Status from what status() copied under its lock, and what needs none."""
@@ -315,7 +320,7 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
     k = server.schedule.index_at(counters["episodes"])
     shards = server.applier.status()["shards"]
     config = server.config
-    done = bool(config.episodes and counters["episodes"] >= config.episodes)
+    done = budget_reached(config, counters["episodes"])
     return Status(
         run_id=server.run_id, state="done" if done else "stopping" if server.stop_requested else "running",
         weight_version=version, updates_applied=counters["updates_applied"],

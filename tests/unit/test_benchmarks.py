@@ -3,8 +3,9 @@
 import pytest
 
 from aec_dist.config import Config
+from aec_dist.report.curves import first_staying_below
 from benchmarks.learner import update_gflop
-from benchmarks.learning import first_staying_below
+from benchmarks.learning import summarise
 from benchmarks.run_summary import compute_share, schedule_share, where_time_went
 
 
@@ -16,6 +17,18 @@ def test_first_episode_staying_below_one():
     assert first_staying_below([0, 500, 1000, 1500, 2000], [3.0, 0.9, 1.2, 0.8, 0.7]) == 1500
     assert first_staying_below([0, 500], [3.0, 1.5]) is None
     assert first_staying_below([0, 500], [0.5, 0.4]) == 0
+
+
+def test_a_learning_runs_summary_says_when_each_joint_and_all_stay_below_one(tmp_path):
+    import json
+
+    tests = {"pan": [2.0, 0.9, 0.8], "tilt": [0.5, 1.1, 0.6], "vergence": [0.9, 0.7, 0.6]}
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps({"step": 500 * (i + 1), **{f"errors/test_{j}": v[i] for j, v in tests.items()}})
+                           + "\n" for i in range(3)))
+    out = summarise(log)
+    assert out["first_staying_below_1"] == {"pan": 1000, "tilt": 1500, "vergence": 500}
+    assert out["all_joints_first_staying_below_1"] == 1500 and out["test_curve"]["episode"] == [500, 1000, 1500]
 
 
 def test_where_a_runs_time_went():
