@@ -4,12 +4,25 @@ the test in flight of each, and the final tests (the large one, the periodic val
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from aec_dist.config import Config
+from aec_dist.interfaces import Status, TestErrors
+from aec_dist.learner import checkpoint
 from aec_dist.run.state import EvalSchedule
 
 KINDS = ("periodic", "large")
+
+
+def last_tested(config: Config, status: Status, latest: TestErrors) -> int | None:
+    """The episode of the last recorded test of a kind when the run continues from its own
+    checkpoint (0: none recorded), else None: another run's checkpoint (--resume) starts a
+    new curve, tested on the schedule."""
+    own = Path(config.run_dir) / checkpoint.FILE_NAME
+    if not status.restored_from or Path(status.restored_from).resolve() != own.resolve():
+        return None
+    return latest.episode if latest.available else 0
 
 
 def final_eval_timeout(config: Config) -> float:
@@ -21,13 +34,15 @@ def final_eval_timeout(config: Config) -> float:
 
 
 class Evaluations:
-    def __init__(self, config: Config, server_name: str, run_id: str, node_id: str, episodes: int):
+    def __init__(self, config: Config, server_name: str, run_id: str, node_id: str, status: Status):
         from aec_dist.actors import evaluator
 
         self.config = config
         self.actors = {kind: evaluator.create(config, server_name, run_id, node_id, kind) for kind in KINDS}
-        self.schedules = {"periodic": EvalSchedule(config.eval_every, episodes),
-                          "large": EvalSchedule(config.eval_large_every, episodes)}
+        self.schedules = {"periodic": EvalSchedule(config.eval_every, status.episodes,
+                                                   last_tested(config, status, status.latest_test)),
+                          "large": EvalSchedule(config.eval_large_every, status.episodes,
+                                                last_tested(config, status, status.latest_large_test))}
         self.pending: dict[str, Any] = dict.fromkeys(KINDS)
 
     def poll(self, episodes: int, training: bool) -> None:

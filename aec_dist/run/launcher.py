@@ -137,7 +137,7 @@ class Launcher:
         except PlacementError as e:
             raise LaunchError(str(e)) from None
         self._seen(status)
-        self.evaluations = Evaluations(cfg, name, self.run_id, node, status.episodes)
+        self.evaluations = Evaluations(cfg, name, self.run_id, node, status)
         self.pool.start()
 
     def _seen(self, status: Status) -> None:

@@ -129,9 +129,14 @@ class EvalSchedule:
     """An evaluation every `every` episodes (0: none), one at a time: one that falls due
     while another runs starts when it ends, at the episode count it then has."""
 
-    def __init__(self, every: int, episodes: int = 0):
+    def __init__(self, every: int, episodes: int = 0, last_tested: int | None = None):
+        """last_tested: in a run restored from its own checkpoint, the episode of its last
+        recorded test (0: none). A test still running when the run stopped was lost with it;
+        if one fell due at or before the checkpoint and none is recorded since, it is due now."""
         self.every = every
         self.next = self._after(episodes)
+        if every and last_tested is not None and episodes >= every and last_tested < episodes // every * every:
+            self.next = episodes
 
     def _after(self, episodes: int) -> int | None:
         return (episodes // self.every + 1) * self.every if self.every else None

@@ -58,11 +58,14 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     assert max(before) > saved.counters["episodes"]  # steps the resumed run must not count twice
     target = saved.counters["episodes"] + 60
     flags = tiny()
-    resumed = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "1000",
+    # tests every 40 now: those due at 40 and 80 are missing from the log (as if lost with the
+    # kill, running when it came), so the run tests at once, not at the next 40
+    resumed = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "40", "--checkpoint-every", "1000",
                             "--run-dir", "run", "--resume", "run", *flags], cwd=tmp_path)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target, 240, what="the resumed run to train on")
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target and st.latest_test.available, 240,
+                 what="the resumed run to train on and test")
         history = stub.GetHistory(pb.GetHistoryRequest(), timeout=10)
     finally:
         resumed.send_signal(signal.SIGINT)
@@ -79,6 +82,8 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     episodes = [p.episode for p in history.losses]
     assert episodes and episodes == sorted(set(episodes))  # the curve has no step twice either
     assert "resumed from" in out
+    tested = [r["step"] for r in read_jsonl(run_dir / "metrics.jsonl") if "errors/test_pan" in r]
+    assert tested and tested[0] < (saved.counters["episodes"] // 40 + 1) * 40, (tested, saved.counters)
 
 
 def test_an_oversized_gradient_is_dropped_and_the_weights_stay_trainable(tmp_path):

@@ -56,6 +56,33 @@ def test_evaluations_fall_due_one_at_a_time():
     assert EvalSchedule(0).next is None and not EvalSchedule(0).due(10**6, running=False)
 
 
+def test_a_test_lost_with_a_stopped_run_is_taken_when_it_continues():
+    # stopped at 2 055 with the test of 2 000 running; continued from the checkpoint at 2 000
+    lost = EvalSchedule(500, episodes=2000, last_tested=1500)
+    assert lost.next == 2000 and lost.due(2000, running=False) and lost.next == 2500
+    assert EvalSchedule(500, episodes=2000, last_tested=2000).next == 2500  # it was recorded: nothing to redo
+    assert EvalSchedule(500, episodes=2100, last_tested=2000).next == 2500
+    assert EvalSchedule(500, episodes=581, last_tested=0).next == 581  # the first test (500) lost
+    assert EvalSchedule(500, episodes=400, last_tested=0).next == 500  # none fell due yet
+    assert EvalSchedule(500, episodes=2000).next == 2500  # another run's checkpoint: the schedule as it is
+    assert EvalSchedule(0, episodes=2000, last_tested=0).next is None
+
+
+def test_only_a_run_continuing_from_its_own_checkpoint_looks_for_lost_tests(tmp_path):
+    from aec_dist.config import Config
+    from aec_dist.interfaces import Status, TestErrors
+    from aec_dist.run.evaluations import last_tested
+
+    config = Config(run_dir=str(tmp_path / "run"))
+    tested = TestErrors(available=True, episode=1500)
+    own = Status(episodes=2000, restored_from=str(tmp_path / "run" / "checkpoint.pt"))
+    assert last_tested(config, own, tested) == 1500
+    assert last_tested(config, own, TestErrors()) == 0
+    other = Status(episodes=2000, restored_from=str(tmp_path / "other" / "checkpoint.pt"))
+    assert last_tested(config, other, tested) is None
+    assert last_tested(config, Status(), TestErrors()) is None  # a fresh run
+
+
 def test_run_state_keeps_the_first_stop_reason_and_checks_states():
     run = RunState()
     assert run.request_stop("SIGINT") and not run.request_stop("StopRun")
