@@ -10,7 +10,9 @@ tests.jsonl:
 - the periodic test at the last tested episode and the mean of the last 3 tests, per
   joint, on the paper's 16-start statistic and the 4-start one, for the tested (averaged)
   and the raw weights; the 90 % bootstrap interval of the last-3 mean over stimuli;
-- the sd of consecutive-test differences over the --window of episodes, per joint;
+- the sd of consecutive-test differences over the --window of episodes, per joint, and
+  what they are made of (per_stimulus_changes: the sd they would have if each stimulus's
+  change were independent, the share of the 3 largest changes);
 - magno bursts: runs of 50-episode blocks whose magno autoencoder loss is above 2x the
   median of the 20 blocks before (and their largest ratio); what the 200 episodes before
   each burst looked like against the run (the diagnosis: largest slips, joint-limit hits,
@@ -122,6 +124,10 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
              "last3_4start": {j: float(np.mean([r[f"{prefix}{j}_4start"] for r in periodic[-3:]])) for j in JOINTS}}
         sd = test_to_test_sd(records, window, prefix)
         k["test_to_test_sd"] = {j: sd[j] for j in JOINTS}
+        in_window = [runs[r["step"]] for r in periodic if window[0] <= r["step"] <= window[1] and r["step"] in runs
+                     and final_key in runs[r["step"]]]
+        if len(in_window) >= 3:
+            k["changes"] = per_stimulus_changes(in_window, final_key)
         last3 = [runs[r["step"]] for r in periodic[-3:] if r["step"] in runs and final_key in runs[r["step"]]]
         if last3:  # each stimulus's mean over starts and the last 3 tests
             k["last3_per_stimulus"] = {j: np.mean([np.abs(np.array(t[final_key][j])).mean(axis=0) for t in last3],
@@ -145,6 +151,24 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
     return out
 
 
+def per_stimulus_changes(tests: list[dict], key: str = "final") -> dict:
+    """What consecutive periodic tests' differences are made of. The test is deterministic on
+    fixed stimuli, so a difference is the weights moving; per joint: `independent_sd`, the
+    sd a difference of the stimulus mean would have if each stimulus's change (its error,
+    mean over starts) were independent with no shift common to all (rms over the pairs of
+    sd(changes) / sqrt(n)): a test of k stimuli would show sqrt(n / k) of it; and
+    `top3_share`, the mean share of a difference's absolute per-stimulus changes carried
+    by its 3 largest."""
+    out = {}
+    for j in JOINTS:
+        per = [np.abs(np.array(t[key][j])).mean(axis=0) for t in tests]
+        changes = [b - a for a, b in zip(per, per[1:])]
+        out[j] = {"independent_sd": float(np.sqrt(np.mean([c.var(ddof=1) / len(c) for c in changes]))),
+                  "top3_share": float(np.mean([np.sort(np.abs(c))[-3:].sum() / max(np.abs(c).sum(), 1e-12)
+                                               for c in changes]))}
+    return out
+
+
 def _large_sd(run_dir: Path) -> dict:
     """The large test's own sd (bootstrap over its stimuli) per joint, tested weights."""
     last = [r for r in read_jsonl(run_dir / "tests.jsonl") if r.get("large")][-1]
@@ -163,6 +187,9 @@ def arm_summary(name: str, trials: list[dict]) -> dict:
         for stat in ("last", "last_4start", "last3", "last3_4start"):
             k[stat] = {j: float(np.mean([t[kind][stat][j] for t in trials])) for j in JOINTS}
         k["test_to_test_sd_per_seed"] = {j: [t[kind]["test_to_test_sd"][j] for t in trials] for j in JOINTS}
+        if all("changes" in t[kind] for t in trials):
+            k["independent_sd_per_seed"] = {j: [t[kind]["changes"][j]["independent_sd"] for t in trials]
+                                            for j in JOINTS}
         if all("last3_per_stimulus" in t[kind] for t in trials):
             k["last3_interval"] = {}
             for j in JOINTS:

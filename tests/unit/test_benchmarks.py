@@ -101,3 +101,20 @@ def test_test_to_test_sd_is_the_sd_of_consecutive_differences_in_the_window():
     assert sd["pan"] == pytest.approx(np.diff(pan[2:]).std(ddof=1))
     assert sd["vergence"] == pytest.approx(2 * sd["pan"])
     assert test_to_test_sd(records, (2500, 3000))["pan"] is None  # two tests: no sd of differences
+
+
+def test_per_stimulus_changes_separate_independent_flips_from_a_common_shift():
+    import numpy as np
+
+    from benchmarks.steady import per_stimulus_changes
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(2, 3, size=(16, 20))  # errors far from 0: the absolute value changes nothing
+    flips = [base + rng.normal(0, 0.4, size=20) for _ in range(40)]  # each stimulus moves on its own
+    shifted = [base + 0.3 * i for i in range(4)]  # every stimulus moves by the same amount
+    tests = lambda errors: [{"final": {j: e.tolist() for j in ("pan", "tilt", "vergence")}} for e in errors]  # noqa: E731
+    independent = per_stimulus_changes(tests(flips))["pan"]
+    # a change of one stimulus: N(0, 0.4) - N(0, 0.4); its 20-stimulus mean: sd 0.4 * sqrt(2 / 20)
+    assert independent["independent_sd"] == pytest.approx(0.4 * np.sqrt(2 / 20), rel=0.15)
+    common = per_stimulus_changes(tests(shifted))["pan"]
+    assert common["independent_sd"] == pytest.approx(0.0, abs=1e-9) and common["top3_share"] == pytest.approx(3 / 20)
