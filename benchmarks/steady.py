@@ -42,6 +42,9 @@ BURST_RATIO = 2.0
 BASELINE_BLOCKS = 20
 BEFORE = 200
 """Episodes before a burst whose numbers are compared with the run's (the diagnosis)."""
+STOPPED_GAP_S = 300.0
+"""Seconds between two episodes that mean the run was stopped (the periodic test runs beside
+training, so training never pauses this long while it runs)."""
 DIAGNOSIS_KEYS = ("episode/max_slip", "episode/limit_hits", "episode/max_vergence_error", "grads/critic_pan_norm",
                   "grads/critic_tilt_norm", "grads/ae_magno_norm", "losses/critic_pan", "losses/critic_tilt",
                   "errors/train_pan", "errors/train_tilt", "perf/staleness")
@@ -111,7 +114,7 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
         if (run_dir / "tests.jsonl").is_file() else {}
     config = json.loads((run_dir / "run.json").read_text())["config"]
     out: dict = {"run_dir": str(run_dir), "seed": config["seed"], "config": config, "episodes": len(applied),
-                 "episodes_per_s": (len(applied) - 1) / (applied[-1]["time"] - applied[0]["time"]),
+                 "episodes_per_s": episodes_per_s(applied),
                  "curve": {"episode": [r["step"] for r in periodic]}}
     kinds = [("tested", "errors/test_", "final")] + ([("raw", "errors/test_raw_", "raw_final")]
                                                      if periodic and "errors/test_raw_pan" in periodic[-1] else [])
@@ -149,6 +152,14 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
     ends, magno = blocks(applied, "losses/ae_magno")
     out["magno_blocks"] = {"episode": ends.tolist(), "loss": magno.tolist()}
     return out
+
+
+def episodes_per_s(applied: list[dict], gap_s: float = STOPPED_GAP_S) -> float:
+    """Applied episodes per second of the time the run trained: a gap of gap_s or more between
+    consecutive episodes is a stop (an interrupted trial continued later) and is left out."""
+    dt = np.diff([r["time"] for r in applied])
+    running = dt[dt < gap_s]
+    return float(len(running) / running.sum()) if running.size and running.sum() > 0 else 0.0
 
 
 def per_stimulus_changes(tests: list[dict], key: str = "final") -> dict:
@@ -198,15 +209,24 @@ def arm_summary(name: str, trials: list[dict]) -> dict:
                 k["last3_interval"][j] = [lo, hi]
         if all("large" in t[kind] for t in trials):
             k["large_mean"] = {j: float(np.mean([t[kind]["large"][j]["mean"] for t in trials])) for j in JOINTS}
-        n = min(len(t["curve"]["episode"]) for t in trials)
-        k["curve"] = {"episode": trials[0]["curve"]["episode"][:n],
-                      **{j: {"mean": np.mean([t[kind]["curve"][j][:n] for t in trials], axis=0).tolist(),
-                             "std": np.std([t[kind]["curve"][j][:n] for t in trials], axis=0).tolist()}
-                         for j in JOINTS}}
+        k["curve"] = pooled_curve(trials, kind)
         out[kind] = k
     if all("large_test_sd_of_mean" in t for t in trials):
         out["large_test_sd_of_mean"] = {j: [t["large_test_sd_of_mean"][j] for t in trials] for j in JOINTS}
     return out
+
+
+def pooled_curve(trials: list[dict], kind: str) -> dict:
+    """Mean and sd over seeds of the periodic test at the points every trial tested. A test
+    starts when it falls due (at the next episode or so: 501, 3 001) and one can be missing
+    (lost with a stopped trial), so tests are matched by the --eval-every point they
+    belong to, not by their index."""
+    every = trials[0]["config"]["eval_every"]
+    points = [{round(e / every) * every: i for i, e in enumerate(t["curve"]["episode"])} for t in trials]
+    common = sorted(set.intersection(*(set(p) for p in points)))
+    return {"episode": common,
+            **{j: {stat: [float(f([t[kind]["curve"][j][p[e]] for t, p in zip(trials, points)])) for e in common]
+                   for stat, f in (("mean", np.mean), ("std", np.std))} for j in JOINTS}}
 
 
 def table(arms: list[dict]) -> str:

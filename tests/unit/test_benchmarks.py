@@ -118,3 +118,24 @@ def test_per_stimulus_changes_separate_independent_flips_from_a_common_shift():
     assert independent["independent_sd"] == pytest.approx(0.4 * np.sqrt(2 / 20), rel=0.15)
     common = per_stimulus_changes(tests(shifted))["pan"]
     assert common["independent_sd"] == pytest.approx(0.0, abs=1e-9) and common["top3_share"] == pytest.approx(3 / 20)
+
+
+def test_episodes_per_second_leave_out_the_time_a_trial_was_stopped():
+    from benchmarks.steady import episodes_per_s
+
+    times = [0.0, 2.0, 4.0, 6.0, 4000.0, 4002.0, 4004.0]  # stopped after the 4th episode, continued later
+    assert episodes_per_s([{"time": t} for t in times]) == pytest.approx(0.5)
+
+
+def test_seeds_curves_are_pooled_at_the_points_they_all_tested():
+    from benchmarks.steady import pooled_curve
+
+    def trial(episodes, pan):
+        return {"config": {"eval_every": 500}, "curve": {"episode": episodes},
+                "tested": {"curve": {"pan": pan, "tilt": pan, "vergence": pan}}}
+
+    trials = [trial([501, 1001, 1500, 2000], [4.0, 3.0, 2.0, 1.0]),
+              trial([500, 1000, 2001], [6.0, 5.0, 3.0])]  # its test at 1 500 was lost
+    curve = pooled_curve(trials, "tested")
+    assert curve["episode"] == [500, 1000, 2000]
+    assert curve["pan"]["mean"] == [5.0, 4.0, 2.0] and curve["pan"]["std"] == [1.0, 1.0, 1.0]
