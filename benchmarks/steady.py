@@ -110,8 +110,8 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
     applied = [r for r in records if r.get("applied")]
     periodic = [r for r in records if "errors/test_pan" in r]
     large = [r for r in records if "errors/large_test_pan" in r]
-    runs = {r["step"]: r for r in read_jsonl(run_dir / "tests.jsonl") if not r.get("large")} \
-        if (run_dir / "tests.jsonl").is_file() else {}
+    test_runs = list(read_jsonl(run_dir / "tests.jsonl")) if (run_dir / "tests.jsonl").is_file() else []
+    runs = {r["step"]: r for r in test_runs if not r.get("large")}
     config = json.loads((run_dir / "run.json").read_text())["config"]
     out: dict = {"run_dir": str(run_dir), "seed": config["seed"], "config": config, "episodes": len(applied),
                  "episodes_per_s": episodes_per_s(applied),
@@ -133,7 +133,7 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
             k["changes"] = per_stimulus_changes(in_window, final_key)
         last3 = [runs[r["step"]] for r in periodic[-3:] if r["step"] in runs and final_key in runs[r["step"]]]
         if last3:  # each stimulus's mean over starts and the last 3 tests
-            k["last3_per_stimulus"] = {j: np.mean([np.abs(np.array(t[final_key][j])).mean(axis=0) for t in last3],
+            k["last3_per_stimulus"] = {j: np.mean([per_stimulus(t, final_key, j) for t in last3],
                                                   axis=0).tolist() for j in JOINTS}
         if large:
             lp = "errors/large_test_" + ("raw_" if kind == "raw" else "")
@@ -144,7 +144,9 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
             k["large"]["episode"] = large[-1]["step"]
         out[kind] = k
     if runs and large:
-        out["large_test_sd_of_mean"] = _large_sd(run_dir)
+        last_large = [r for r in test_runs if r.get("large")][-1]  # its own sd: bootstrap over its stimuli
+        out["large_test_sd_of_mean"] = {j: bootstrap_interval(per_stimulus(last_large, "final", j))[2]
+                                        for j in JOINTS}
     found = bursts(applied)
     out["bursts"] = [{**b, "diagnosis": diagnose(applied, b)} for b in found]
     out["magno_largest_block_ratio"] = largest_ratio(applied)
@@ -172,7 +174,7 @@ def per_stimulus_changes(tests: list[dict], key: str = "final") -> dict:
     by its 3 largest."""
     out = {}
     for j in JOINTS:
-        per = [np.abs(np.array(t[key][j])).mean(axis=0) for t in tests]
+        per = [per_stimulus(t, key, j) for t in tests]
         changes = [b - a for a, b in zip(per, per[1:])]
         out[j] = {"independent_sd": float(np.sqrt(np.mean([c.var(ddof=1) / len(c) for c in changes]))),
                   "top3_share": float(np.mean([np.sort(np.abs(c))[-3:].sum() / max(np.abs(c).sum(), 1e-12)
@@ -180,10 +182,10 @@ def per_stimulus_changes(tests: list[dict], key: str = "final") -> dict:
     return out
 
 
-def _large_sd(run_dir: Path) -> dict:
-    """The large test's own sd (bootstrap over its stimuli) per joint, tested weights."""
-    last = [r for r in read_jsonl(run_dir / "tests.jsonl") if r.get("large")][-1]
-    return {j: bootstrap_interval(np.abs(np.array(last["final"][j])).mean(axis=0))[2] for j in JOINTS}
+def per_stimulus(test: dict, key: str, joint: str) -> np.ndarray:
+    """A tests.jsonl record's error per stimulus: the mean over starts of |error|
+    (key "final" for the tested weights, "raw_final" for the raw ones)."""
+    return np.abs(np.array(test[key][joint])).mean(axis=0)
 
 
 def arm_summary(name: str, trials: list[dict]) -> dict:
