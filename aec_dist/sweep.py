@@ -12,15 +12,21 @@ Its CPUs are a Ray Tune placement group (one bundle per worker, and the learner'
 learner mode), so as many trials train at once as the cluster holds. After training each
 trial runs the whole SPEC §9 protocol on its weights (the paper's claims as numbers) and,
 with --cross-stimuli, the test error on the other stimulus set (trained on the built-in
-photos: that folder; trained on a folder: the built-in photos). An interrupted sweep
-(Ctrl-C) continues with --resume: finished trials are kept, the others continue from
-their last checkpoint. The sweep writes DIR/summary.json and DIR/report/index.html.
+photos: that folder; trained on a folder: the built-in photos). A sweep stopped with
+Ctrl-C (or SIGTERM) stops its running trials as a launch does: each writes its checkpoint
+at the episode it stopped (a second Ctrl-C stops at once, losing the episodes since each
+trial's last periodic checkpoint). It continues with --resume: finished trials are kept,
+the others continue from their checkpoint. The sweep writes DIR/summary.json and
+DIR/report/index.html.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+import signal
 import sys
 import time
 import typing
@@ -41,6 +47,8 @@ from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import resolve_token
 
 GRPC_ADDRESS_FILE = "grpc_address"
+STOP_FILE = "stop_requested"
+"""Written in the sweep's directory by a stopped sweep: its trials see it at their next poll and stop."""
 BUILTIN = "builtin"
 """--cross-stimuli's name for the photos bundled with scikit-image."""
 REPORT_EVERY_S = 10.0
@@ -142,6 +150,8 @@ def run_trial(params: dict) -> None:
     if done_file.is_file():  # finished before an interruption that Tune did not see end
         tune.report(_final_metrics(json.loads(done_file.read_text())))
         return
+    if stop_file(cfg).is_file():  # (an error, so that --resume runs it)
+        raise RuntimeError(f"trial {run_dir.name} not started: the sweep was stopped")
     run_dir.mkdir(parents=True, exist_ok=True)
     if (run_dir / checkpoint.FILE_NAME).is_file():
         cfg = cfg.replace(resume=str(run_dir))  # an interrupted trial continues
@@ -169,7 +179,9 @@ def _train(cfg: Config, reserved) -> dict:
     last = [0.0]
 
     def on_status(status: Status) -> None:
-        if time.time() - last[0] >= REPORT_EVERY_S:
+        if stop_file(cfg).is_file():  # the sweep was stopped: a stop as a launch's, with its checkpoint
+            launcher.request_stop("the sweep was stopped")
+        elif time.time() - last[0] >= REPORT_EVERY_S:
             last[0] = time.time()
             tune.report(_progress_metrics(status))
 
@@ -239,7 +251,37 @@ def _final_metrics(result: dict) -> dict:
     return metrics
 
 
+def stop_file(cfg: Config) -> Path:
+    return Path(cfg.run_dir).parent.parent / STOP_FILE  # a trial runs in SWEEP_DIR/trials/<name>
+
+
 # --- the sweep (the driver) ---
+@contextlib.contextmanager
+def stopping_trials_gracefully(sweep_dir: Path):
+    """The first SIGINT/SIGTERM writes the stop file (each running trial checkpoints and
+    ends, a pending one does not start, and fit() returns); a second one interrupts at once.
+    Tune's own SIGINT handler is off: it ends trials without their checkpoint."""
+    marker = sweep_dir / STOP_FILE
+    marker.unlink(missing_ok=True)  # (a resumed sweep's)
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(signum, frame):
+        if marker.is_file():
+            raise KeyboardInterrupt
+        marker.write_text(f"{signal.Signals(signum).name} {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        print(f"aec_dist sweep: {signal.Signals(signum).name}: stopping the running trials, each with its "
+              "checkpoint (again to stop at once)", file=sys.stderr, flush=True)
+
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+    for s in old:
+        signal.signal(s, on_signal)
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+
+
 def tuner(sweep_dir: Path, spec: dict, restore: bool):
     from ray import tune
 
@@ -321,8 +363,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"aec_dist sweep: {how}; {cpus:g} CPUs; {len(spec['trials'])} trials of {need:g} CPUs in {sweep_dir}"
               + (f"; Ray dashboard http://{dashboard}" if dashboard else ""), flush=True)
         # (a sweep stopped before Tune first saved its state starts its trials afresh)
-        grid = tuner(sweep_dir, spec, restore=(sweep_dir / "tune").is_dir()).fit()
+        with stopping_trials_gracefully(sweep_dir):
+            grid = tuner(sweep_dir, spec, restore=(sweep_dir / "tune").is_dir()).fit()
         summary = write_summary(sweep_dir)
+    except KeyboardInterrupt:
+        print(f"aec_dist sweep: interrupted; continue with: python -m aec_dist.sweep --resume {sweep_dir}",
+              file=sys.stderr, flush=True)
+        return 130
     finally:
         ray.shutdown()
     print(table(summary))

@@ -1,5 +1,5 @@
 """`python -m aec_dist.sweep`: the grid, bad input, and a real tiny sweep on Ray Tune that
-is interrupted mid-trial (SIGINT) and continued with --resume."""
+is stopped mid-trial (SIGINT: the trial checkpoints) and continued with --resume."""
 
 import json
 import signal
@@ -52,36 +52,44 @@ def test_resume_needs_a_sweep_and_nothing_else(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
-def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path):
+def test_a_stopped_sweep_keeps_its_trials_episodes_and_continues_without_redoing_finished_ones(tmp_path):
     sweep_dir = tmp_path / "sweep"
     trials = sweep_dir / "trials"
     first, second = trials / "reward-new_seed-1", trials / "reward-new_seed-2"
     cmd = [sys.executable, "-m", "aec_dist.sweep"]
+    # no periodic checkpoint: whatever the second trial keeps, its stop wrote
     proc = subprocess.Popen(
         [*cmd, "--sweep-dir", str(sweep_dir), "--seeds", "1-2", "--workers", "1", "--episodes", "40",
          "--eval-every", "0", "--eval-stimuli", "1", "--eval-large-stimuli", "1", "--protocol-stimuli", "1",
-         "--checkpoint-every", "5",
+         "--checkpoint-every", "100000",
          "--max-concurrent", "1", "--batch-size", "50", "--no-tensorboard", *EMBEDDED],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        wait_for(lambda: (second / checkpoint.FILE_NAME).is_file() or proc.poll() is not None, 240,
-                 what="the second trial's first checkpoint")
+        wait_for(lambda: (second / sweep.GRPC_ADDRESS_FILE).is_file() or proc.poll() is not None, 240,
+                 what="the second trial's start")
         assert proc.poll() is None, proc.stdout.read()  # (the sweep did not end early)
         assert (first / TRIAL_FILE).is_file()  # one at a time: the first trial has finished
         # while it trains, a trial is a normal run: its status answers over gRPC
         address = (second / sweep.GRPC_ADDRESS_FILE).read_text().strip()
         with grpc.insecure_channel(address) as channel:
-            status = grpc_status(pb_grpc.StatusServiceStub(channel))
-        assert status is not None and (status.config["seed"], status.config["reward"]) == ("2", "new"), status
+            stub = pb_grpc.StatusServiceStub(channel)
+            status = wait_for(lambda: (s := grpc_status(stub)) is not None and s.episodes >= 3 and s, 120,
+                              what="the second trial's third episode")
+        assert (status.config["seed"], status.config["reward"]) == ("2", "new"), status
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
     finally:
         proc.kill()
     assert proc.returncode == 1, out
+    assert "stopping the running trials" in out
     assert "continue with: python -m aec_dist.sweep --resume" in out
-    assert not (second / TRIAL_FILE).exists(), "the second trial was to be interrupted mid-run"
+    assert not (second / TRIAL_FILE).exists(), "the second trial was to be stopped mid-run"
+    # the stop wrote the trial's checkpoint: no episode it had trained is lost
+    logged = [json.loads(line) for line in (second / "metrics.jsonl").read_text().splitlines()]
+    saved = checkpoint.load(second).counters["episodes"]
+    assert saved >= max(status.episodes, *(r["step"] for r in logged if r.get("applied"))), saved
     kept = {p: p.stat().st_mtime_ns for p in first.iterdir()}
-    saved, interrupted = checkpoint.load(second).counters["episodes"], time.time()
+    interrupted = time.time()
 
     resumed = subprocess.run([*cmd, "--resume", str(sweep_dir)], cwd=tmp_path, capture_output=True, text=True,
                              timeout=300)
@@ -92,7 +100,8 @@ def test_an_interrupted_sweep_continues_without_redoing_finished_trials(tmp_path
     # interrupt, and the resumed run logged only episodes after the checkpoint's (from scratch,
     # it would log episode 1 again)
     episodes = [json.loads(line) for line in (second / "metrics.jsonl").read_text().splitlines()]
-    episodes = [(r["step"], r["time"]) for r in episodes if "episode/texture" in r]
+    # (a push that arrived after the stop is logged as dropped, at the count it did not raise)
+    episodes = [(r["step"], r["time"]) for r in episodes if r.get("applied")]
     assert len({step for step, _ in episodes}) == len(episodes), "an episode was logged twice"
     assert 1 in {step for step, t in episodes if t < interrupted}
     assert all(step > saved for step, t in episodes if t > interrupted)
