@@ -41,7 +41,9 @@ BLOCK = 50
 BURST_RATIO = 2.0
 BASELINE_BLOCKS = 20
 BEFORE = 200
-"""Episodes before a burst whose numbers are compared with the run's (the diagnosis)."""
+"""Episodes before a burst whose numbers the diagnosis compares with the REFERENCE episodes."""
+REFERENCE = 1000
+"""Episodes before those: what the run was like just before (its own stage of learning)."""
 STOPPED_GAP_S = 300.0
 """Seconds between two episodes that mean the run was stopped (the periodic test runs beside
 training, so training never pauses this long while it runs)."""
@@ -80,22 +82,25 @@ def largest_ratio(applied: list[dict], key: str = "losses/ae_magno") -> float:
 
 
 def diagnose(applied: list[dict], burst: dict) -> dict:
-    """The BEFORE episodes before a burst (and its first block) against the whole run: the
-    mean of each DIAGNOSIS_KEYS number, its ratio to the run's, and the crops seen most."""
+    """The BEFORE episodes before a burst and the burst against the REFERENCE episodes before
+    those: the mean of each DIAGNOSIS_KEYS number, its ratio to the reference's, and the crops
+    seen most. (A local reference: against the whole run, whose early episodes have large
+    errors, any late stretch looks calm.)"""
     before = [r for r in applied if burst["start"] - BEFORE <= r["step"] < burst["start"]]
     during = [r for r in applied if burst["start"] <= r["step"] <= burst["end"]]
+    reference = [r for r in applied if burst["start"] - BEFORE - REFERENCE <= r["step"] < burst["start"] - BEFORE]
     out: dict = {}
     for key in DIAGNOSIS_KEYS:
-        run = [r[key] for r in applied if key in r]
-        if not run:
+        ref = [r[key] for r in reference if key in r]
+        if not ref:
             continue
-        base = float(np.mean(run))
+        base = float(np.mean(ref))
         for name, part in (("before", before), ("during", during)):
             v = [r[key] for r in part if key in r]
             if v:
                 out.setdefault(key, {})[name] = float(np.mean(v))
                 out[key][f"{name}_ratio"] = float(np.mean(v) / base) if base else None
-        out.setdefault(key, {})["run"] = base
+        out.setdefault(key, {})["reference"] = base
     crops: dict[str, int] = {}
     for r in before + during:
         if "episode/crop" in r:

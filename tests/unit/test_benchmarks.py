@@ -139,3 +139,14 @@ def test_seeds_curves_are_pooled_at_the_points_they_all_tested():
     curve = pooled_curve(trials, "tested")
     assert curve["episode"] == [500, 1000, 2000]
     assert curve["pan"]["mean"] == [5.0, 4.0, 2.0] and curve["pan"]["std"] == [1.0, 1.0, 1.0]
+
+
+def test_a_bursts_lead_up_is_compared_with_the_episodes_just_before_it_not_the_whole_run():
+    from benchmarks.steady import BEFORE, REFERENCE, diagnose
+
+    # early episodes slip far, late ones little and evenly: the lead-up to a late burst is
+    # ordinary for its stage (against the whole run's mean it would look calm)
+    applied = [{"step": s, "episode/max_slip": 10.0 if s <= 1000 else 3.0} for s in range(1, 4001)]
+    d = diagnose(applied, {"start": 3901, "end": 3950})["episode/max_slip"]
+    assert 3901 - BEFORE - REFERENCE > 1000
+    assert d["reference"] == 3.0 and d["before_ratio"] == 1.0 and d["during_ratio"] == 1.0
