@@ -110,6 +110,20 @@ def diagnose(applied: list[dict], burst: dict) -> dict:
     return out
 
 
+def rises(applied: list[dict], key: str = "grads/ae_magno_norm", above: float = 1.2, step: int = 100) -> list[list]:
+    """[start, ratio] of each BEFORE-episode window (every `step` episodes) whose mean of `key`
+    is above `above` x that of the REFERENCE episodes before it: how often the diagnosis's
+    lead-up numbers rise without a burst."""
+    value = {r["step"]: r[key] for r in applied if key in r}
+    out = []
+    for start in range(REFERENCE + 1, max(value, default=0) - BEFORE + 2, step):
+        window = [value[k] for k in range(start, start + BEFORE) if k in value]
+        ref = [value[k] for k in range(start - REFERENCE, start) if k in value]
+        if window and ref and np.mean(window) > above * np.mean(ref):
+            out.append([start, float(np.mean(window) / np.mean(ref))])
+    return out
+
+
 def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
     records = list(read_jsonl(run_dir / "metrics.jsonl"))
     applied = [r for r in records if r.get("applied")]
@@ -154,6 +168,7 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
                                         for j in JOINTS}
     found = bursts(applied)
     out["bursts"] = [{**b, "diagnosis": diagnose(applied, b)} for b in found]
+    out["magno_grad_rises"] = rises(applied)
     out["magno_largest_block_ratio"] = largest_ratio(applied)
     out["parvo_largest_block_ratio"] = largest_ratio(applied, "losses/ae_parvo")
     ends, magno = blocks(applied, "losses/ae_magno")

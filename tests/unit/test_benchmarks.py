@@ -150,3 +150,12 @@ def test_a_bursts_lead_up_is_compared_with_the_episodes_just_before_it_not_the_w
     d = diagnose(applied, {"start": 3901, "end": 3950})["episode/max_slip"]
     assert 3901 - BEFORE - REFERENCE > 1000
     assert d["reference"] == 3.0 and d["before_ratio"] == 1.0 and d["during_ratio"] == 1.0
+
+
+def test_rises_are_windows_above_the_episodes_before_them():
+    from benchmarks.steady import BEFORE, REFERENCE, rises
+
+    applied = [{"step": s, "grads/ae_magno_norm": 2.0 if 3001 <= s < 3001 + BEFORE else 1.0} for s in range(1, 5001)]
+    found = rises(applied, above=1.5)
+    assert [start for start, _ in found] == [3001]  # the window on the raised stretch; no other one
+    assert found[0][1] == 2.0 and REFERENCE < 3001
