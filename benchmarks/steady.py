@@ -81,29 +81,38 @@ def largest_ratio(applied: list[dict], key: str = "losses/ae_magno") -> float:
     return float(max(ratios)) if ratios else float("nan")
 
 
+def series(applied: list[dict], key: str) -> dict[int, float]:
+    """One logged number by episode."""
+    return {r["step"]: r[key] for r in applied if key in r}
+
+
+def window_mean(value: dict[int, float], lo: int, hi: int) -> float | None:
+    """The mean over episodes lo .. hi-1 (None where none logged it)."""
+    v = [value[k] for k in range(lo, hi) if k in value]
+    return float(np.mean(v)) if v else None
+
+
 def diagnose(applied: list[dict], burst: dict) -> dict:
     """The BEFORE episodes before a burst and the burst against the REFERENCE episodes before
     those: the mean of each DIAGNOSIS_KEYS number, its ratio to the reference's, and the crops
     seen most. (A local reference: against the whole run, whose early episodes have large
     errors, any late stretch looks calm.)"""
-    before = [r for r in applied if burst["start"] - BEFORE <= r["step"] < burst["start"]]
-    during = [r for r in applied if burst["start"] <= r["step"] <= burst["end"]]
-    reference = [r for r in applied if burst["start"] - BEFORE - REFERENCE <= r["step"] < burst["start"] - BEFORE]
+    start, end = burst["start"], burst["end"]
     out: dict = {}
     for key in DIAGNOSIS_KEYS:
-        ref = [r[key] for r in reference if key in r]
-        if not ref:
+        value = series(applied, key)
+        base = window_mean(value, start - BEFORE - REFERENCE, start - BEFORE)
+        if base is None:
             continue
-        base = float(np.mean(ref))
-        for name, part in (("before", before), ("during", during)):
-            v = [r[key] for r in part if key in r]
-            if v:
-                out.setdefault(key, {})[name] = float(np.mean(v))
-                out[key][f"{name}_ratio"] = float(np.mean(v) / base) if base else None
+        for name, lo, hi in (("before", start - BEFORE, start), ("during", start, end + 1)):
+            mean = window_mean(value, lo, hi)
+            if mean is not None:
+                out.setdefault(key, {})[name] = mean
+                out[key][f"{name}_ratio"] = mean / base if base else None
         out.setdefault(key, {})["reference"] = base
     crops: dict[str, int] = {}
-    for r in before + during:
-        if "episode/crop" in r:
+    for r in applied:
+        if start - BEFORE <= r["step"] <= end and "episode/crop" in r:
             name = str(r["episode/crop"]).split("@")[0]
             crops[name] = crops.get(name, 0) + 1
     out["crops_before_and_during"] = dict(sorted(crops.items(), key=lambda kv: -kv[1]))
@@ -114,13 +123,12 @@ def rises(applied: list[dict], key: str = "grads/ae_magno_norm", above: float = 
     """[start, ratio] of each BEFORE-episode window (every `step` episodes) whose mean of `key`
     is above `above` x that of the REFERENCE episodes before it: how often the diagnosis's
     lead-up numbers rise without a burst."""
-    value = {r["step"]: r[key] for r in applied if key in r}
+    value = series(applied, key)
     out = []
     for start in range(REFERENCE + 1, max(value, default=0) - BEFORE + 2, step):
-        window = [value[k] for k in range(start, start + BEFORE) if k in value]
-        ref = [value[k] for k in range(start - REFERENCE, start) if k in value]
-        if window and ref and np.mean(window) > above * np.mean(ref):
-            out.append([start, float(np.mean(window) / np.mean(ref))])
+        window, ref = window_mean(value, start, start + BEFORE), window_mean(value, start - REFERENCE, start)
+        if window is not None and ref and window > above * ref:
+            out.append([start, window / ref])
     return out
 
 
