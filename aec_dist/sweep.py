@@ -272,6 +272,7 @@ def stopping_trials_gracefully(sweep_dir: Path):
         print(f"aec_dist sweep: {signal.Signals(signum).name}: stopping the running trials, each with its "
               "checkpoint (again to stop at once)", file=sys.stderr, flush=True)
 
+    tune_handler = os.environ.get("TUNE_DISABLE_SIGINT_HANDLER")
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     for s in old:
         signal.signal(s, on_signal)
@@ -280,6 +281,10 @@ def stopping_trials_gracefully(sweep_dir: Path):
     finally:
         for s, handler in old.items():
             signal.signal(s, handler)
+        if tune_handler is None:
+            del os.environ["TUNE_DISABLE_SIGINT_HANDLER"]
+        else:
+            os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = tune_handler
 
 
 def tuner(sweep_dir: Path, spec: dict, restore: bool):

@@ -21,6 +21,7 @@ def test_the_first_signal_writes_the_stop_file_the_second_interrupts(tmp_path, m
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
     assert signal.getsignal(signal.SIGINT) is before
+    assert os.environ["TUNE_DISABLE_SIGINT_HANDLER"] == "0"  # as it was
 
 
 def test_a_trial_finds_the_stop_file_of_its_sweep(tmp_path):
