@@ -83,10 +83,12 @@ class Config:
     """Threshold of the critics' Huber loss, in reward units (the authors' code: 0.5)."""
     critic_clip: float = 0.0
     """Clip each critic's gradient to this L2 norm before it is applied (0: no clipping)."""
-    lr_schedule: Literal["constant", "cosine", "linear"] = "constant"
-    """Learning rates over the updates: constant (the paper), or decaying to lr_final x the start at --episodes."""
+    lr_schedule: Literal["constant", "cosine", "linear"] = "cosine"
+    """Learning rates over the updates: constant (the paper), or decaying to lr_final x the start (docs/results.md)."""
     lr_final: float = 0.1
     """With a decaying lr_schedule: the final learning rates as a fraction of ae_lr and critic_lr."""
+    lr_decay_episodes: int = 5000
+    """With a decaying lr_schedule: updates until lr_final, held after (any --episodes, 0 and resumes included)."""
     ema_decay: float = 0.999
     """Polyak averaging for the tested (greedy) policy: avg = d*avg + (1-d)*weights per update (0: off); acting stays raw."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
@@ -167,6 +169,7 @@ class Config:
                     "buffer_size", "batch_size", "torch_threads", "eval_distance",
                     "eval_stimuli", "workers", "checkpoint_every", "reward_scale", "max_gradient", "storage_sync_s",
                     "log_every", "placement_timeout_s", "episodes_per_texture", "huber_delta", "lr_final",
+                    "lr_decay_episodes",
                     "eval_large_stimuli", "cpus_per_worker"]
         for name in positive:
             if not getattr(self, name) > 0:
@@ -186,9 +189,6 @@ class Config:
             raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.lr_final > 1.0:
             raise ConfigError(f"lr_final must be in (0, 1], got {self.lr_final}")
-        if self.lr_schedule != "constant" and not self.episodes:
-            raise ConfigError(f"lr_schedule {self.lr_schedule!r} decays over --episodes: give a number of episodes "
-                              "(0 runs until stopped)")
         if self.eval_large_stimuli < self.eval_stimuli:
             raise ConfigError(f"eval_large_stimuli ({self.eval_large_stimuli}) must be >= eval_stimuli "
                               f"({self.eval_stimuli})")

@@ -53,7 +53,8 @@ def table(s: pb.Status) -> str:
     losses = [(k[len("losses/"):], v) for k, v in sorted(s.latest.items()) if k.startswith("losses/ae_")
               or k.startswith("losses/critic_")]
     if losses:
-        lines.append("losses: " + "  ".join(f"{k} {v:.4f}" for k, v in losses))
+        lines.append("losses: " + "  ".join(f"{k} {v:.4f}" for k, v in losses)
+                     + (f"   lr x{s.latest['grads/lr_factor']:.3f}" if "grads/lr_factor" in s.latest else ""))
     if s.last_checkpoint.path:
         lines.append(f"checkpoint {s.last_checkpoint.path} (version {s.last_checkpoint.version})")
     if s.workers:

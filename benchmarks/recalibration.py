@@ -2,6 +2,7 @@
 
     python -m benchmarks.recalibration --checkpoints RUN_A RUN_B [--episodes-after 1500]
                                        [--eval-every 250] [--only NAME ...]
+                                       [--lr-schedule constant|cosine|linear] [--out DIR]
 
 For each trained checkpoint (a 10 000-episode run directory) and each perturbation of
 PERTURBATIONS:
@@ -14,8 +15,11 @@ PERTURBATIONS:
 - recovery: episodes after the change until every joint's test error stays below 1
   (None: it never does within the run), and the final test error.
 
-Writes benchmarks/results/recalibration/{NAME}-s{SEED}.json per run, summary.json and
-recovery.png (test error per joint against episodes since the change: learning, with
+--lr-schedule: the resumed runs' schedule (default: the launch's); a decaying one continues
+from the checkpoint's updates, so past --lr-decay-episodes it learns at --lr-final x the rate.
+
+Writes {NAME}-s{SEED}.json per run, summary.json and recovery.png into --out
+(default benchmarks/results/recalibration/) (test error per joint against episodes since the change: learning, with
 the frozen and the before levels as lines).
 """
 
@@ -68,7 +72,8 @@ def static_test_error(run_dir: Path, perturbation: str) -> dict[str, float]:
     return {j: r[j] for j in JOINTS}
 
 
-def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every: int, out_dir: Path) -> dict:
+def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every: int, out_dir: Path,
+            lr_schedule: str | None = None) -> dict:
     from aec_dist.learner import checkpoint
 
     ckpt = checkpoint.load(run_dir)
@@ -85,6 +90,8 @@ def recover(run_dir: Path, name: str, perturbation: str, after: int, eval_every:
            "--ema-decay", "0"]  # the raw weights' recovery, as frozen() tests them (averaged ones lag ~1 000 updates)
     if perturbation:
         cmd += ["--perturb", f"{start}:{perturbation}"]
+    if lr_schedule:
+        cmd += ["--lr-schedule", lr_schedule]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3 * 3600)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
@@ -138,8 +145,12 @@ def main() -> None:
                         help="keep the results of earlier runs in benchmarks/results/recalibration/ for the figure and "
                              "summary (with --only)")
     parser.add_argument("--runs-dir", default="/tmp/aec_recalibration", help="where the runs' directories go")
+    parser.add_argument("--lr-schedule", choices=["constant", "cosine", "linear"], default=None,
+                        help="the resumed runs' learning-rate schedule (default: the launch's default)")
+    parser.add_argument("--out", type=Path, default=OUT, help="where the results go")
     args = parser.parse_args()
-    OUT.mkdir(parents=True, exist_ok=True)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     runs = Path(args.runs_dir)
     runs.mkdir(parents=True, exist_ok=True)
     results = []
@@ -148,24 +159,25 @@ def main() -> None:
         for name in args.only or PERTURBATIONS:
             perturbation = PERTURBATIONS[name]
             frozen = static_test_error(ckpt, perturbation)
-            learning = recover(ckpt, name, perturbation, args.episodes_after, args.eval_every, runs)
+            learning = recover(ckpt, name, perturbation, args.episodes_after, args.eval_every, runs, args.lr_schedule)
             r = {"name": name, "perturbation": perturbation, "checkpoint": str(ckpt), "seed": learning["seed"],
                  "before": before, "frozen": frozen, "learning": learning}
             results.append(r)
-            (OUT / f"{name}-s{learning['seed']}.json").write_text(json.dumps({"machine": machine(), **r}, indent=1))
+            r["lr_schedule"] = args.lr_schedule or Config().lr_schedule
+            (out / f"{name}-s{learning['seed']}.json").write_text(json.dumps({"machine": machine(), **r}, indent=1))
             fmt = lambda d: " ".join(f"{j} {d[j]:.2f}" for j in JOINTS)  # noqa: E731
             print(f"{name:20} seed {learning['seed']}: before {fmt(before)} | frozen {fmt(frozen)} | after "
                   f"{args.episodes_after}: {fmt(learning['final'])} | stays below 1 after "
                   f"{learning['episodes_to_stay_below_1']} episodes ({learning['wall_s'] / 60:.1f} min)", flush=True)
     if args.merge:  # the runs of the other perturbations, from earlier invocations
         done = {(r["name"], r["seed"]) for r in results}
-        for path in sorted(OUT.glob("*-s*.json")):
+        for path in sorted(out.glob("*-s*.json")):
             r = json.loads(path.read_text())
             if (r.get("name"), r.get("seed")) not in done and r.get("name") in PERTURBATIONS:
                 results.append(r)
         order = list(PERTURBATIONS)
         results.sort(key=lambda r: (order.index(r["name"]), r["seed"]))
-    figure(results, OUT / "recovery.png")
+    figure(results, out / "recovery.png")
     summary = {name: {"perturbation": PERTURBATIONS[name],
                       "episodes_to_stay_below_1": [r["learning"]["episodes_to_stay_below_1"]
                                                    for r in results if r["name"] == name],
@@ -176,10 +188,10 @@ def main() -> None:
                       "final": {j: float(np.mean([r["learning"]["final"][j] for r in results if r["name"] == name]))
                                 for j in JOINTS}}
                for name in dict.fromkeys(r["name"] for r in results)}
-    (OUT / "summary.json").write_text(json.dumps({"machine": machine(), "episodes_after": args.episodes_after,
+    (out / "summary.json").write_text(json.dumps({"machine": machine(), "episodes_after": args.episodes_after,
                                                   "eval_every": args.eval_every, "perturbations": summary},
                                                  indent=1) + "\n")
-    print("wrote", OUT / "summary.json", OUT / "recovery.png")
+    print("wrote", out / "summary.json", out / "recovery.png")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The steadiness arms (issue 27): each arm a sweep of seeds, compared on one table and figure.
 
     python -m benchmarks.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out benchmarks/results/steady]
-                                [--window 3000 5000]
+                                [--window 3000 5000] [--keep]
 
 An arm is a `python -m aec_dist.sweep` directory (3 seeds x 5 000 episodes of one setting,
 the periodic test every 500, with --ema-decay --eval-raw its raw weights tested beside the
@@ -19,7 +19,8 @@ tests.jsonl:
   crops, critic gradient norms);
 - the final large test (mean, interval, its own sd) and episodes/s.
 Writes OUT/<arm>-s<seed>.json per trial (with the commit and the CPU model), OUT/summary.json,
-OUT/table.md and OUT/curves.png.
+OUT/table.md and OUT/curves.png. --keep: the arms whose trial JSONs OUT already holds (their
+sweep directories may be gone) stay in the summary, table and figure, ahead of the new ones.
 """
 
 from __future__ import annotations
@@ -310,14 +311,26 @@ def figure(arms: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def kept_arms(out: Path, replaced: set[str]) -> list[dict]:
+    """The arms of the trial JSONs already in `out` (<arm>-s<seed>.json), but those in `replaced`."""
+    trials: dict[str, list[dict]] = {}
+    for path in sorted(out.glob("*-s*.json")):
+        arm = path.stem.rsplit("-s", 1)[0]
+        if arm not in replaced:
+            trials.setdefault(arm, []).append(json.loads(path.read_text()))
+    return [{**arm_summary(arm, ts), "commit": ts[0].get("commit", "unknown"),
+             "cpu": ts[0]["machine"]["cpu"] if ts[0].get("machine") else "unknown"} for arm, ts in trials.items()]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("arms", type=Path, nargs="+")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--window", type=int, nargs=2, default=(3000, 5000))
+    parser.add_argument("--keep", action="store_true", help="keep the arms whose trial JSONs are in --out already")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    arms = []
+    arms = kept_arms(args.out, {arm.name for arm in args.arms}) if args.keep else []
     for arm in args.arms:
         commit = (arm / "commit.txt").read_text().strip() if (arm / "commit.txt").is_file() else "unknown"
         trials = []

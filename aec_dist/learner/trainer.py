@@ -19,7 +19,7 @@ from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, labelled, split_first, test_error, test_record
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor
+from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor_at
 from aec_dist.logs import Logger
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
@@ -60,7 +60,8 @@ class Trainer:
         batch = self.buffer.sample(self.rng, cfg.batch_size)
         grad, metrics = compute_gradients(self.net, batch, cfg.precision, huber_delta=cfg.huber_delta,
                                           critic_clip=cfg.critic_clip, impl=cfg.update_impl)
-        self.adam.step(self.flat, grad, lr_factor(cfg.lr_schedule, cfg.lr_final, self.version + 1, cfg.episodes))
+        metrics["grads/lr_factor"] = lr_factor_at(cfg, self.version + 1)
+        self.adam.step(self.flat, grad, metrics["grads/lr_factor"])
         if self.average is not None:
             self.average.update(self.flat)
         self.net.set_flat(self.flat)

@@ -472,6 +472,11 @@ def lr_factor(schedule: str, final: float, step: int, total: int) -> float:
     raise ValueError(f"unknown lr_schedule {schedule!r}")
 
 
+def lr_factor_at(cfg: Any, update: int) -> float:
+    """lr_factor of a Config's schedule (--lr-schedule, --lr-final, --lr-decay-episodes) at `update`."""
+    return lr_factor(cfg.lr_schedule, cfg.lr_final, update, cfg.lr_decay_episodes)
+
+
 class Polyak:
     """The averaged weights of the tested policy: avg <- d avg + (1 - d) w after every update,
     with d ramped up as min(decay, (1 + t) / (10 + t)) so early averages do not cling to the

@@ -24,7 +24,7 @@ import ray
 from aec_dist.config import Config
 from aec_dist.interfaces import DropReason, Push
 from aec_dist.learner.networks import AECNet, Weights
-from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor, resolve_precision
+from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor_at, resolve_precision
 from aec_dist.param_server import policy
 from aec_dist.param_server.mirrors import Mirrors
 from aec_dist.param_server.shard import create_shards, gather_state, shard_spans
@@ -83,7 +83,7 @@ class LocalAdam:
 
     def apply(self, push: Push, gradient: np.ndarray, version: int) -> None:
         cfg = self.config
-        self.adam.step(self.flat, gradient, lr_factor(cfg.lr_schedule, cfg.lr_final, version, cfg.episodes))
+        self.adam.step(self.flat, gradient, lr_factor_at(cfg, version))
         if self.average is not None:
             self.average.update(self.flat)
 

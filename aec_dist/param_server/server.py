@@ -47,7 +47,7 @@ from aec_dist.interfaces import (
 )
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, init_weights
-from aec_dist.learner.update import Adam
+from aec_dist.learner.update import Adam, lr_factor_at
 from aec_dist.param_server import appliers
 from aec_dist.param_server.durability import Durability
 from aec_dist.param_server.mirrors import Mirrors
@@ -131,6 +131,7 @@ class ParameterServer:
             if reason is None:
                 self.version += 1
                 self.applier.apply(push, gradient, self.version)
+                summary["grads/lr_factor"] = lr_factor_at(self.config, self.version)  # the rate this update had
                 self._count_applied(push, staleness, summary, now)
             else:
                 self.counters[f"dropped_{reason}"] += 1

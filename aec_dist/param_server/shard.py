@@ -24,7 +24,7 @@ import ray
 
 from aec_dist.config import Config
 from aec_dist.learner.networks import AECNet
-from aec_dist.learner.update import Adam, Polyak, lr_factor
+from aec_dist.learner.update import Adam, Polyak, lr_factor_at
 from aec_dist.param_server.wire import decode_gradient
 
 
@@ -97,7 +97,7 @@ class WeightShard:
         if gradient is None:  # the server checked the push; only a broken worker sends this
             raise ValueError(f"shard [{self.lo}, {self.hi}): the slice of version {version} is malformed")
         cfg = self.config
-        self.adam.step(self.flat, gradient, lr_factor(cfg.lr_schedule, cfg.lr_final, version, cfg.episodes))
+        self.adam.step(self.flat, gradient, lr_factor_at(cfg, version))
         if self.average is not None:
             self.average.update(self.flat)
         self.version = version

@@ -10,6 +10,7 @@ from aec_dist.config import Config
 from aec_dist.launch import LaunchError, with_learner_device
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
+from aec_dist.learner.update import lr_factor_at
 from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
 from tests.ray_helpers import launch, tiny
@@ -37,6 +38,9 @@ def test_embedded_run_to_completion(tmp_path):
     assert len(applied) == 24 and {r["worker"] for r in applied} == {0, 1}
     assert all(0 <= r["perf/staleness"] <= staleness_bound(Config().max_staleness, 2) for r in applied)
     assert all("losses/ae_magno" in r and "errors/train_pan" in r for r in applied)
+    # the rate each update had, by the default schedule (cosine over 5 000: from 1 to just below here)
+    assert all(r["grads/lr_factor"] == pytest.approx(lr_factor_at(Config(), r["version"])) for r in applied)
+    assert applied[0]["grads/lr_factor"] == 1.0 > applied[-1]["grads/lr_factor"] > 0.99
     tests = [r for r in records if "errors/test_vergence" in r]
     assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
     large = [r for r in records if "errors/large_test_vergence" in r]
@@ -52,7 +56,7 @@ def test_embedded_run_to_completion(tmp_path):
     events = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
     events.Reload()
     tags = set(events.Tags()["scalars"])
-    assert {"losses/ae_parvo", "errors/train_pan", "errors/test_vergence", "perf/staleness"} <= tags
+    assert {"losses/ae_parvo", "errors/train_pan", "errors/test_vergence", "perf/staleness", "grads/lr_factor"} <= tags
     assert {t.split("/")[0] for t in tags} <= {"losses", "errors", "rewards", "perf", "eval", "grads", "episode"}
 
 

@@ -100,7 +100,7 @@ def test_a_learner_device_outside_learner_mode_is_refused():
 @pytest.mark.parametrize("values,message", [
     ({"ema_decay": 1.0}, "ema_decay must be in"),
     ({"ema_decay": -0.1}, "ema_decay must be in"),
-    ({"lr_schedule": "cosine", "episodes": 0}, "decays over --episodes"),
+    ({"lr_decay_episodes": 0}, "lr_decay_episodes must be > 0"),
     ({"lr_final": 1.5}, "lr_final must be in"),
     ({"lr_final": 0.0}, "lr_final must be > 0"),
     ({"huber_delta": 0.0}, "huber_delta must be > 0"),

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from aec_dist.config import Config
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.update import (
     NATIVE_BF16_ENV,
@@ -15,6 +16,7 @@ from aec_dist.learner.update import (
     compute_gradients,
     cpu_has_native_bf16,
     lr_factor,
+    lr_factor_at,
     native_bf16,
     resolve_precision,
 )
@@ -168,6 +170,16 @@ def test_learning_rate_schedules():
     assert lr_factor("cosine", 0.1, 251, 1000) == pytest.approx(0.1 + 0.9 * (1 + np.cos(np.pi / 4)) / 2)
     assert lr_factor("linear", 0.1, 5000, 1000) == pytest.approx(0.1)  # after --episodes: the final rate
     assert lr_factor("cosine", 0.2, 1001, 1000) == pytest.approx(0.2)
+
+
+def test_the_default_schedule_decays_over_5000_updates_whatever_the_run_length():
+    """The measured setting (docs/results.md, arm C): any --episodes, 0 (until stopped) included."""
+    for episodes in (0, 1000, 10_000):
+        cfg = Config(episodes=episodes)
+        assert lr_factor_at(cfg, 1) == 1.0 and lr_factor_at(cfg, 2501) == pytest.approx(0.55)
+        assert lr_factor_at(cfg, 5001) == lr_factor_at(cfg, 20_000) == pytest.approx(0.1)  # held after
+    assert lr_factor_at(Config(lr_schedule="constant"), 20_000) == 1.0  # the paper's
+    assert lr_factor_at(Config(lr_decay_episodes=100), 51) == pytest.approx(0.55)
 
 
 def test_a_scaled_adam_step_is_torch_adam_at_the_scaled_rate():
