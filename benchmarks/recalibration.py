@@ -18,9 +18,9 @@ PERTURBATIONS:
 --lr-schedule: the resumed runs' schedule (default: the launch's); a decaying one continues
 from the checkpoint's updates, so past --lr-decay-episodes it learns at --lr-final x the rate.
 
-Writes {NAME}-s{SEED}.json per run, summary.json and recovery.png into --out
-(default benchmarks/results/recalibration/) (test error per joint against episodes since the change: learning, with
-the frozen and the before levels as lines).
+Writes {NAME}-s{SEED}.json per run, summary.json and recovery.png (test error per joint
+against episodes since the change: learning, with the frozen and the before levels as
+lines) into --out (default benchmarks/results/recalibration/).
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--only", nargs="*", default=None, choices=sorted(PERTURBATIONS))
     parser.add_argument("--merge", action="store_true",
-                        help="keep the results of earlier runs in benchmarks/results/recalibration/ for the figure and "
+                        help="keep the results of earlier runs in --out for the figure and "
                              "summary (with --only)")
     parser.add_argument("--runs-dir", default="/tmp/aec_recalibration", help="where the runs' directories go")
     parser.add_argument("--lr-schedule", choices=["constant", "cosine", "linear"], default=None,
