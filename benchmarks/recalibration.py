@@ -161,9 +161,9 @@ def main() -> None:
             frozen = static_test_error(ckpt, perturbation)
             learning = recover(ckpt, name, perturbation, args.episodes_after, args.eval_every, runs, args.lr_schedule)
             r = {"name": name, "perturbation": perturbation, "checkpoint": str(ckpt), "seed": learning["seed"],
+                 "lr_schedule": args.lr_schedule or Config().lr_schedule,
                  "before": before, "frozen": frozen, "learning": learning}
             results.append(r)
-            r["lr_schedule"] = args.lr_schedule or Config().lr_schedule
             (out / f"{name}-s{learning['seed']}.json").write_text(json.dumps({"machine": machine(), **r}, indent=1))
             fmt = lambda d: " ".join(f"{j} {d[j]:.2f}" for j in JOINTS)  # noqa: E731
             print(f"{name:20} seed {learning['seed']}: before {fmt(before)} | frozen {fmt(frozen)} | after "

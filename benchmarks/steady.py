@@ -311,6 +311,13 @@ def figure(arms: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def arm_record(name: str, trials: list[dict]) -> dict:
+    """arm_summary with the commit and the CPU model its trials (trial_summary's, with those) ran on."""
+    first = trials[0]
+    return {**arm_summary(name, trials), "commit": first.get("commit", "unknown"),
+            "cpu": first["machine"]["cpu"] if first.get("machine") else "unknown"}
+
+
 def kept_arms(out: Path, replaced: set[str]) -> list[dict]:
     """The arms of the trial JSONs already in `out` (<arm>-s<seed>.json), but those in `replaced`."""
     trials: dict[str, list[dict]] = {}
@@ -318,8 +325,7 @@ def kept_arms(out: Path, replaced: set[str]) -> list[dict]:
         arm = path.stem.rsplit("-s", 1)[0]
         if arm not in replaced:
             trials.setdefault(arm, []).append(json.loads(path.read_text()))
-    return [{**arm_summary(arm, ts), "commit": ts[0].get("commit", "unknown"),
-             "cpu": ts[0]["machine"]["cpu"] if ts[0].get("machine") else "unknown"} for arm, ts in trials.items()]
+    return [arm_record(arm, ts) for arm, ts in trials.items()]
 
 
 def main() -> None:
@@ -344,8 +350,7 @@ def main() -> None:
             (args.out / f"{arm.name}-s{t['seed']}.json").write_text(json.dumps(t, indent=1) + "\n")
             trials.append(t)
         if trials:
-            arms.append({**arm_summary(arm.name, trials), "commit": commit,
-                         "cpu": trials[0]["machine"]["cpu"] if trials[0].get("machine") else "unknown"})
+            arms.append(arm_record(arm.name, trials))
     (args.out / "summary.json").write_text(json.dumps(arms, indent=1) + "\n")
     text = table(arms)
     (args.out / "table.md").write_text(text)
