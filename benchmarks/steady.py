@@ -33,6 +33,7 @@ import numpy as np
 
 from aec_dist.learner.evaluation import bootstrap_interval
 from aec_dist.logs import read_jsonl
+from aec_dist.report.sweep import TRIAL_FILE
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import RESULTS
 from benchmarks.noise_floor import test_to_test_sd
@@ -175,6 +176,13 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
         last_large = [r for r in test_runs if r.get("large")][-1]  # its own sd: bootstrap over its stimuli
         out["large_test_sd_of_mean"] = {j: bootstrap_interval(per_stimulus(last_large, "final", j))[2]
                                         for j in JOINTS}
+    if (run_dir / TRIAL_FILE).is_file():  # a sweep trial trained on one stimulus set, tested on another
+        cross = json.loads((run_dir / TRIAL_FILE).read_text()).get("cross_test")
+        if cross:
+            out["cross_test"] = {"stimuli": cross["stimuli"],
+                                 **{j: {s: cross["stats"][j][s] for s in ("mean", "mean_4start", "ci_lo", "ci_hi",
+                                                                          "sd_of_mean", "n_stimuli")}
+                                    for j in JOINTS}}
     found = bursts(applied)
     out["bursts"] = [{**b, "diagnosis": diagnose(applied, b)} for b in found]
     out["magno_grad_rises"] = rises(applied)
@@ -242,6 +250,9 @@ def arm_summary(name: str, trials: list[dict]) -> dict:
             k["large_mean"] = {j: float(np.mean([t[kind]["large"][j]["mean"] for t in trials])) for j in JOINTS}
         k["curve"] = pooled_curve(trials, kind)
         out[kind] = k
+    if all("cross_test" in t for t in trials):
+        out["cross_test"] = {"stimuli": trials[0]["cross_test"]["stimuli"],
+                             "mean": {j: float(np.mean([t["cross_test"][j]["mean"] for t in trials])) for j in JOINTS}}
     if all("large_test_sd_of_mean" in t for t in trials):
         out["large_test_sd_of_mean"] = {j: [t["large_test_sd_of_mean"][j] for t in trials] for j in JOINTS}
     return out
@@ -274,11 +285,14 @@ def table(arms: list[dict]) -> str:
             k = a[kind]
             interval = (" " + " / ".join(f"[{k['last3_interval'][j][0]:.2f}, {k['last3_interval'][j][1]:.2f}]"
                                          for j in JOINTS)) if "last3_interval" in k else ""
+            cross = (f" ({f(a['cross_test']['mean'])})" if "cross_test" in a and kind == "tested" else "")
             rows.append(f"| {a['arm']} | {kind} | {f(k['last'])} ({f(k['last_4start'])}) | {f(k['last3'])}{interval} | "
-                        f"{sd(k['test_to_test_sd_per_seed'])} | {f(k['large_mean']) if 'large_mean' in k else '-'} | "
+                        f"{sd(k['test_to_test_sd_per_seed'])} | {f(k['large_mean']) if 'large_mean' in k else '-'}{cross} | "
                         f"{', '.join(map(str, a['bursts_per_run']))} ({max(a['magno_largest_block_ratio']):.1f}) | "
                         f"{a['episodes_per_s']:.2f} |")
-    return "\n".join(rows) + "\n\nPan / tilt / vergence; mean over the arm's seeds.\n"
+    return "\n".join(rows) + ("\n\nPan / tilt / vergence; mean over the arm's seeds. An arm trained on other "
+                               "stimuli (--stimuli) shows its large test on those, and in brackets the same test "
+                               "on the built-in set (the sweep's --cross-stimuli builtin).\n")
 
 
 def figure(arms: list[dict], path: Path) -> None:

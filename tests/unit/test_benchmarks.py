@@ -159,3 +159,23 @@ def test_rises_are_windows_above_the_episodes_before_them():
     found = rises(applied, above=1.5)
     assert [start for start, _ in found] == [3001]  # the window on the raised stretch; no other one
     assert found[0][1] == 2.0 and REFERENCE < 3001
+
+
+def test_an_arm_trained_on_other_stimuli_shows_its_test_on_the_built_in_set_beside():
+    from benchmarks.steady import arm_summary, table
+
+    def trial(seed, own, builtin):
+        joints = lambda v: {j: v for j in ("pan", "tilt", "vergence")}  # noqa: E731
+        return {"seed": seed, "episodes": 5000, "episodes_per_s": 3.0, "bursts": [], "magno_largest_block_ratio": 1.1,
+                "config": {"eval_every": 500}, "curve": {"episode": [500]},
+                "tested": {**{s: joints(own) for s in ("last", "last_4start", "last3", "last3_4start")},
+                           "test_to_test_sd": joints(0.1), "curve": joints([own]),
+                           "large": joints({"mean": own})},
+                "cross_test": {"stimuli": "built-in", **joints({"mean": builtin})}}
+
+    arm = arm_summary("E-mcgill", [trial(1, 0.4, 0.8), trial(2, 0.6, 1.0)])
+    assert arm["cross_test"]["mean"]["pan"] == 0.9 and arm["tested"]["large_mean"]["tilt"] == 0.5
+    row = table([arm]).splitlines()[2]
+    assert "| 0.50 / 0.50 / 0.50 (0.90 / 0.90 / 0.90) |" in row
+    mixed = arm_summary("D", [trial(1, 0.4, 0.8), {k: v for k, v in trial(2, 0.6, 1.0).items() if k != "cross_test"}])
+    assert "cross_test" not in mixed and "(0.90" not in table([mixed])  # only where every seed has one
