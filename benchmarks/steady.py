@@ -17,7 +17,8 @@ tests.jsonl:
   median of the 20 blocks before (and their largest ratio); what the 200 episodes before
   each burst looked like against the run (the diagnosis: largest slips, joint-limit hits,
   crops, critic gradient norms);
-- the final large test (mean, interval, its own sd) and episodes/s.
+- the final large test (mean, interval, its own sd) and episodes/s; for a trial trained on
+  other stimuli, its sweep's large test on the built-in set beside (--cross-stimuli builtin).
 Writes OUT/<arm>-s<seed>.json per trial (with the commit and the CPU model), OUT/summary.json,
 OUT/table.md and OUT/curves.png. --keep: the arms whose trial JSONs OUT already holds (their
 sweep directories may be gone) stay in the summary, table and figure, ahead of the new ones.
