@@ -177,13 +177,14 @@ def trial_summary(run_dir: Path, window: tuple[int, int]) -> dict:
         last_large = [r for r in test_runs if r.get("large")][-1]  # its own sd: bootstrap over its stimuli
         out["large_test_sd_of_mean"] = {j: bootstrap_interval(per_stimulus(last_large, "final", j))[2]
                                         for j in JOINTS}
-    if (run_dir / TRIAL_FILE).is_file():  # a sweep trial trained on one stimulus set, tested on another
-        cross = json.loads((run_dir / TRIAL_FILE).read_text()).get("cross_test")
-        if cross:
-            out["cross_test"] = {"stimuli": cross["stimuli"],
-                                 **{j: {s: cross["stats"][j][s] for s in ("mean", "mean_4start", "ci_lo", "ci_hi",
-                                                                          "sd_of_mean", "n_stimuli")}
-                                    for j in JOINTS}}
+    result = json.loads((run_dir / TRIAL_FILE).read_text()) if (run_dir / TRIAL_FILE).is_file() else {}
+    out["machine"] = result.get("machine")
+    cross = result.get("cross_test")  # a sweep trial trained on one stimulus set, tested on another
+    if cross:
+        out["cross_test"] = {"stimuli": cross["stimuli"],
+                             **{j: {s: cross["stats"][j][s] for s in ("mean", "mean_4start", "ci_lo", "ci_hi",
+                                                                      "sd_of_mean", "n_stimuli")}
+                                for j in JOINTS}}
     found = bursts(applied)
     out["bursts"] = [{**b, "diagnosis": diagnose(applied, b)} for b in found]
     out["magno_grad_rises"] = rises(applied)
@@ -356,12 +357,11 @@ def main() -> None:
         commit = (arm / "commit.txt").read_text().strip() if (arm / "commit.txt").is_file() else "unknown"
         trials = []
         for run_dir in sorted((arm / "trials").iterdir()):
-            if not (run_dir / "trial.json").is_file():
+            if not (run_dir / TRIAL_FILE).is_file():
                 print(f"{run_dir.name}: not finished, left out")
                 continue
             t = trial_summary(run_dir, tuple(args.window))
             t["commit"] = commit
-            t["machine"] = json.loads((run_dir / "trial.json").read_text()).get("machine")
             (args.out / f"{arm.name}-s{t['seed']}.json").write_text(json.dumps(t, indent=1) + "\n")
             trials.append(t)
         if trials:
