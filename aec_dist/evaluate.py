@@ -2,11 +2,12 @@
 
     python -m aec_dist.evaluate CHECKPOINT_OR_RUN_DIR --out DIR [--stimuli DIR]
                                 [--runs RUN_DIR ...] [--n-stimuli N] [--test-stimuli N]
+                                [--weights tested|raw]
 
 Runs the SPEC §9 protocol on the checkpoint's tested weights (the averaged ones of a run
-with --ema-decay): the test (the paper's 16 starts on the large test's stimuli), the
-controlled-error set, the behaviour set, and the controlled-error set again with random
-weights, and writes PNG
+with --ema-decay; --weights raw: the raw ones, which act and compute rewards): the test
+(the paper's 16 starts on the large test's stimuli), the controlled-error set, the
+behaviour set, and the controlled-error set again with random weights, and writes PNG
 figures with the numbers behind each as JSON, plus index.html. Training curves come
 from the run directory's metrics.jsonl, and from every --runs directory (runs with the
 same reward are grouped: mean and spread over their seeds). --stimuli evaluates on the
@@ -42,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="stimuli of the controlled-error and behaviour sets (default: the run's eval_stimuli, 20)")
     parser.add_argument("--test-stimuli", type=int, default=None,
                         help="stimuli of the test (default: the run's large test, eval_large_stimuli, 100)")
+    parser.add_argument("--weights", choices=["tested", "raw"], default="tested",
+                        help="the tested policy's weights (averaged where the run kept them) or the raw ones")
     args = parser.parse_args(argv)
     try:
         ckpt = checkpoint.load(args.source, expected_layout=AECNet().layout)
@@ -61,10 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     source = Path(args.source)
     run_dirs = ([source] if source.is_dir() else [source.parent]) + [Path(r) for r in args.runs]
-    print(f"evaluating {source} (version {ckpt.version}): the test on {config.eval_large_stimuli} stimuli, the sets on "
-          f"{config.eval_stimuli} stimuli "
-          f"from {config.stimuli or 'the built-in set'}", flush=True)
-    weights = ckpt.weights if ckpt.averaged is None else ckpt.averaged  # the tested policy
+    raw = args.weights == "raw" or ckpt.averaged is None
+    weights, kind = (ckpt.weights, "raw") if raw else (ckpt.averaged, "averaged")
+    print(f"evaluating {source} (version {ckpt.version}, {kind} weights): the test on {config.eval_large_stimuli} "
+          f"stimuli, the sets on {config.eval_stimuli} stimuli from {config.stimuli or 'the built-in set'}", flush=True)
     results = run_protocol(config, weights, config.eval_stimuli)
     curves = training_curves(run_dirs)
     for name, data in [("test_error", results["test_error"]), ("controlled_error_set", results["controlled"]),
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     figures = draw(results, curves, out)
     print("animations", flush=True)
     figures.update(animate(config, weights, out))
-    write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}")
+    write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}, {kind} weights")
     t = results["test_error"]
     print("test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS))
     print(f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")

@@ -87,6 +87,23 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     assert "range (71 px) after about 18 iterations" in (report / "index.html").read_text()
 
 
+def test_weights_raw_reports_the_raw_weights_not_the_averaged_ones(run_dir, tmp_path, capsys):
+    from aec_dist.learner import checkpoint
+
+    ckpt = checkpoint.load(run_dir)
+    assert not np.array_equal(ckpt.weights, ckpt.averaged)
+    out = tmp_path / "raw"
+    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1", "--weights", "raw"]) == 0
+    assert "raw weights" in capsys.readouterr().out
+    assert "raw weights" in (out / "index.html").read_text()
+    env = BinocularHeadEnv(ckpt.config.replace(eval_stimuli=1, eval_large_stimuli=1))
+    try:
+        assert json.loads((out / "test_error.json").read_text()) == \
+            json.loads(json.dumps(evaluation.test_error(env, Agent.from_weights(ckpt.weights), n_stimuli=1)))
+    finally:
+        env.close()
+
+
 def test_bad_inputs_are_clear_errors(run_dir, tmp_path, capsys):
     assert evaluate.main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o")]) == 2
     assert "no checkpoint at" in capsys.readouterr().err
