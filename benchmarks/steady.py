@@ -361,6 +361,9 @@ def main() -> None:
                 print(f"{run_dir.name}: not finished, left out")
                 continue
             t = trial_summary(run_dir, tuple(args.window))
+            if any(seen["seed"] == t["seed"] for seen in trials):  # one file per seed: never overwrite a trial
+                raise SystemExit(f"{arm}: {run_dir.name} records seed {t['seed']}, as another trial of the arm does "
+                                 "(a run resumed without its --seed records the default, 1)")
             t["commit"] = commit
             (args.out / f"{arm.name}-s{t['seed']}.json").write_text(json.dumps(t, indent=1) + "\n")
             trials.append(t)
