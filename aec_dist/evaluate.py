@@ -64,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     source = Path(args.source)
     run_dirs = ([source] if source.is_dir() else [source.parent]) + [Path(r) for r in args.runs]
-    raw = args.weights == "raw" or ckpt.averaged is None
-    weights, kind = (ckpt.weights, "raw") if raw else (ckpt.averaged, "averaged")
+    weights, kind = ckpt.tested_weights(raw=args.weights == "raw")
     print(f"evaluating {source} (version {ckpt.version}, {kind} weights): the test on {config.eval_large_stimuli} "
           f"stimuli, the sets on {config.eval_stimuli} stimuli from {config.stimuli or 'the built-in set'}", flush=True)
     results = run_protocol(config, weights, config.eval_stimuli)

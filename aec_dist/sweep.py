@@ -218,7 +218,7 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     from aec_dist.sim.env import BinocularHeadEnv
 
     ckpt = checkpoint.load(cfg.run_dir)
-    weights = ckpt.weights if ckpt.averaged is None else ckpt.averaged
+    weights, _ = ckpt.tested_weights()
     config = cfg.replace(tensorboard=False)
     out: dict = {"protocol_stimuli": n_stimuli}
     if n_stimuli:

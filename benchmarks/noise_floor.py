@@ -118,11 +118,11 @@ def main() -> None:
     if args.from_log:
         return from_log(args)
     ckpt = checkpoint.load(args.checkpoint)
-    averaged = args.weights == "tested" and ckpt.averaged is not None
+    weights, kind = ckpt.tested_weights(raw=args.weights == "raw")
     config = ckpt.config.replace(eval_large_stimuli=max(args.stimuli, ckpt.config.eval_stimuli), tensorboard=False)
     env = BinocularHeadEnv(config)
     net = AECNet()
-    net.set_flat(ckpt.averaged if averaged else ckpt.weights)
+    net.set_flat(weights)
     start = time.time()
     last = [0.0]
 
@@ -137,14 +137,14 @@ def main() -> None:
     finally:
         env.close()
     result = {"checkpoint": str(args.checkpoint), "version": ckpt.version, "episodes": ckpt.counters.get("episodes"),
-              "weights": "averaged" if averaged else "raw", "stimuli": args.stimuli, "subset": args.subset,
+              "weights": kind, "stimuli": args.stimuli, "subset": args.subset,
               "starts": len(test["starts"]), "test_s": time.time() - start,
               "floor": floor({j: np.array(test["final"][j]) for j in JOINTS}, tuple(test["starts"]), args.subset)}
     run_dir = args.checkpoint if args.checkpoint.is_dir() else args.checkpoint.parent
     if (run_dir / "metrics.jsonl").is_file():
         records = list(read_jsonl(run_dir / "metrics.jsonl"))
         result["run_test_to_test"] = test_to_test_sd(records, tuple(args.window))
-        if averaged:
+        if kind == "averaged":
             result["run_test_to_test_raw"] = test_to_test_sd(records, tuple(args.window), "errors/test_raw_")
     print(f"tested in {result['test_s']:.0f} s")
     report(result, args.subset)

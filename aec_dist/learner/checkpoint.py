@@ -47,6 +47,11 @@ class Checkpoint:
     averaged: np.ndarray | None = None
     """The Polyak-averaged weights of the tested policy (--ema-decay); None without."""
 
+    def tested_weights(self, raw: bool = False) -> tuple[np.ndarray, str]:
+        """(weights, "averaged" or "raw"): the tested policy's (the averaged ones where the
+        run kept them), or with raw the raw ones, which act and compute the rewards."""
+        return (self.weights, "raw") if raw or self.averaged is None else (self.averaged, "averaged")
+
 
 def _digest(tensors: list[torch.Tensor]) -> str:
     h = hashlib.sha256()
