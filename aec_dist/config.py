@@ -25,6 +25,29 @@ from typing import Any, Literal
 MAX_WORKERS = 10_000
 """The most workers a run may be resized to."""
 
+OPERATIONAL = frozenset({
+    "episodes", "run_dir", "resume", "torch_threads", "update_impl", "eval_every", "eval_large_every", "eval_raw",
+    "workers", "cpus_per_worker", "learner_device", "address", "max_staleness", "wait_for_nodes",
+    "placement_timeout_s", "shards", "wire", "max_gradient", "checkpoint_every", "storage", "storage_sync_s",
+    "grpc_address", "grpc_token", "grpc_token_file", "grpc_read_token", "grpc_tls_cert", "grpc_tls_key", "log_every",
+    "tensorboard"})
+"""The fields a continuation (--resume) may give anew: where, how fast and how long the run is carried out
+and watched, not what it learns (the same arithmetic: shards and the update implementations are equal to the
+bit, tested). Every other field is the run's definition: restored from the checkpoint, and refused when typed
+with another value (docs/operations.md)."""
+
+LEGACY_VALUES: dict[str, Any] = {
+    "lr_schedule": "constant",  # introduced so in 1f5a76a; cosine since 3bbdd88
+    "ema_decay": 0.0,  # 1f5a76a; 0.999 since 93988aa
+    "eval_raw": True,  # 1f5a76a; False since 93988aa
+    "eval_large_every": 2500,  # 1f5a76a; 0 since 07ae86e
+}
+"""What a checkpoint written before a field existed gets for it: the field's default when it was
+introduced (`git log -p aec_dist/config.py`), which reproduced the behaviour before it, where today's
+default differs. Every other field's default is still its introduction's. A field added from now on
+whose default is not the old behaviour goes here (tests/unit/learner/test_checkpoint.py checks
+every field missing from the oldest kept fixture is accounted for)."""
+
 
 class ConfigError(ValueError):
     """A configuration value is out of range or of the wrong kind."""
@@ -174,7 +197,7 @@ class Config:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ["episodes", "screen_speed_max", "eval_every", "eval_large_every", "critic_clip"]:
+        for name in ["seed", "episodes", "screen_speed_max", "eval_every", "eval_large_every", "critic_clip"]:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.max_staleness < -1:
@@ -235,23 +258,40 @@ class Config:
         return cls(**values)
 
     @classmethod
+    def from_stored(cls, values: dict[str, Any], *, source: str = "config") -> tuple[Config, list[str]]:
+        """A config as a checkpoint stored it, and the fields it lacked (written before they
+        existed), filled with the values that reproduce its old behaviour (LEGACY_VALUES), not
+        today's defaults."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        missing = sorted(known - set(values))
+        filled = {name: LEGACY_VALUES[name] for name in missing if name in LEGACY_VALUES}
+        if "eval_large_stimuli" in missing:  # (before it, no test was larger than the periodic one)
+            filled["eval_large_stimuli"] = max(100, int(values.get("eval_stimuli", 20)))
+        return cls.from_dict({**values, **filled}, source=source), missing
+
+    @classmethod
     def from_file(cls, path: str | Path) -> Config:
         """Read a .json or .toml file of field values (unnamed fields keep defaults)."""
-        path = Path(path)
-        try:
-            text = path.read_bytes()
-        except OSError as e:
-            raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
-        try:
-            if path.suffix == ".toml":
-                values = tomllib.loads(text.decode())
-            else:
-                values = json.loads(text)
-        except (ValueError, UnicodeDecodeError) as e:
-            raise ConfigError(f"config file {path} is not valid {path.suffix or 'JSON'}: {e}") from e
-        if not isinstance(values, dict):
-            raise ConfigError(f"config file {path} must hold a table of field values")
-        return cls.from_dict(values, source=str(path))
+        return cls.from_dict(read_file(path), source=str(path))
+
+
+def read_file(path: str | Path) -> dict[str, Any]:
+    """The field values of a .json or .toml config file (checked as names when a Config is made)."""
+    path = Path(path)
+    try:
+        text = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
+    try:
+        if path.suffix == ".toml":
+            values = tomllib.loads(text.decode())
+        else:
+            values = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path} is not valid {path.suffix or 'JSON'}: {e}") from e
+    if not isinstance(values, dict):
+        raise ConfigError(f"config file {path} must hold a table of field values")
+    return values
 
 
 def worker_cpus(cpus_per_worker: float) -> float:
@@ -302,10 +342,17 @@ def field_groups(cls: type = Config) -> dict[str, str]:
     return groups
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse, but a bad flag or value is one line (not the ~60-flag usage block) and exit 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser(prog: str, description: str, fields: list[str] | None = None) -> argparse.ArgumentParser:
     """An argparse parser with one --flag per Config field (or per named field), in
     argument groups by the dataclass's sections (run, simulator, learning, ...)."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = ArgumentParser(prog=prog, description=description)
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="JSON or TOML file of field values; flags given here override it")
     hints, docs, sections = typing.get_type_hints(Config), field_docs(), field_groups()
@@ -331,15 +378,42 @@ def build_parser(prog: str, description: str, fields: list[str] | None = None) -
     return parser
 
 
+def typed_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The field values the user gave: the --config file's, then the flags typed on top (the
+    parser's defaults are SUPPRESS, so an untyped flag is absent). ConfigError for a bad file."""
+    flags = {k: v for k, v in vars(args).items() if k in {f.name for f in dataclasses.fields(Config)}}
+    return {**(read_file(args.config) if getattr(args, "config", None) else {}), **flags}
+
+
 def config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Config:
-    """File values, then flags on top; any bad value exits with the parser's usage error."""
-    values = {k: v for k, v in vars(args).items() if k in {f.name for f in dataclasses.fields(Config)}}
+    """File values, then flags on top; any bad value exits 2 with the parser's one-line error."""
     try:
-        base = Config.from_file(args.config) if args.config else Config()
-        return base.replace(**values)
+        return Config.from_dict(typed_values(args), source=args.config or "flags")
     except ConfigError as e:
         parser.error(str(e))
         raise  # unreachable: parser.error exits
+
+
+def parse_value(name: str, text: str) -> Any:
+    """A field's value from its text on a command line (`--override FIELD=VALUE`, a sweep's
+    --grid), checked by the field's own rules; ConfigError names the field."""
+    hints = typing.get_type_hints(Config)
+    if name not in hints:
+        raise ConfigError(f"{name!r} is not a config field")
+    hint = hints[name]
+    try:
+        if hint is bool:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError("true or false")
+            value: Any = text.lower() in ("true", "1")
+        elif typing.get_origin(hint) is Literal:
+            value = text
+        else:
+            value = hint(text)
+        Config(**{name: value})  # the field's own checks
+    except (ValueError, TypeError, ConfigError) as e:
+        raise ConfigError(f"{name}: bad value {text!r}" + (f" ({e})" if str(e) else "")) from None
+    return value
 
 
 def markdown() -> str:

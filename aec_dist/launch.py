@@ -22,17 +22,19 @@ os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
 
 import fcntl
+import shlex
+import shutil
 import signal
 import socket
 import sys
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
 
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args
+from aec_dist.config import Config, ConfigError, build_parser, typed_values
 from aec_dist.learner import checkpoint
 from aec_dist.learner.update import NATIVE_BF16_ENV, PrecisionError, resolve_precision
 from aec_dist.param_server.policy import check_staleness_bound, staleness_warning
+from aec_dist.run import resume
 from aec_dist.run.console import Console
 from aec_dist.run.driver import (
     RunFailed,
@@ -44,37 +46,23 @@ from aec_dist.run.driver import (
     train,
 )
 from aec_dist.run.launcher import Launcher, LaunchError, with_learner_device  # noqa: F401 - the CLI's names
+from aec_dist.run.resume import PATH_FIELDS, Continuation, absolute
 from aec_dist.sim.perturb import PerturbationError, Schedule
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import GrpcError, resolve_token
-from aec_dist.storage import RunStorage, StorageError, is_uri
+from aec_dist.storage import RunStorage, StorageError, check_uri, is_uri, local_path
 
 NAMESPACE = "aec_dist"
 """Ray namespace of every run's named actors (so other drivers and tools can find them)."""
-CREDENTIAL_KEYS = ("access_key", "secret_key", "session_token")
-"""pyarrow's S3 URI options that carry credentials."""
-
-
-def check_uri(flag: str, uri: str) -> None:
-    """Refuse credentials inside a storage URI (s3://KEY:SECRET@bucket/..., ?secret_key=...):
-    the URI is written to run.json, checkpoints, summaries and logs, and served by the status."""
-    if not is_uri(uri):
-        return
-    parts = urlsplit(uri)
-    if parts.username or parts.password or set(parse_qs(parts.query)) & set(CREDENTIAL_KEYS):
-        raise ConfigError(f"--{flag}: the URI holds credentials, which would be written to run.json, checkpoints "
-                          "and logs and shown by the status: give them to the storage library instead (for S3: "
-                          "AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_SESSION_TOKEN, a profile or a role)")
-
-
 def _overlaps(a: Path, b: Path) -> bool:
     a, b = a.resolve(), b.resolve()
     return a == b or a in b.parents or b in a.parents
 
 
-def check_inputs(config: Config) -> None:
+def check_inputs(config: Config, continuation: Continuation | None = None) -> None:
     """Everything that can be checked before touching Ray, so bad input fails fast (and
-    nothing is written: no run directory, no token, no storage)."""
+    nothing is written: no run directory, no token, no storage). A continuation's checkpoint
+    and run directory are checked already (resume.plan)."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
     try:
         Schedule(config.perturb)
@@ -85,51 +73,35 @@ def check_inputs(config: Config) -> None:
     check_staleness_bound(config.max_staleness, config.workers, config.mode)
     check_uri("storage", config.storage)
     check_uri("resume", config.resume)
-    own = Path(config.run_dir) / checkpoint.FILE_NAME
-    if is_uri(config.resume):
-        if own.exists():
-            raise LaunchError(f"{config.run_dir} already holds a checkpoint: resuming from {config.resume} would "
-                              f"replace it; choose another --run-dir")
-        RunStorage(config.resume)  # a usable URI (its files are fetched once the run directory is ours)
-    elif config.resume:
-        checkpoint.load(config.resume, expected_layout=_layout())  # raises CheckpointError
-    elif own.exists():
+    if continuation is None and (Path(config.run_dir) / checkpoint.FILE_NAME).exists():
         raise LaunchError(f"{config.run_dir} already holds a checkpoint of an earlier run: continue it with "
                           f"--resume {config.run_dir}, or choose another --run-dir")
     if config.storage:
-        if not is_uri(config.storage) and _overlaps(Path(config.storage), Path(config.run_dir)):
+        folder = local_path(config.storage)
+        if folder is not None and _overlaps(folder, Path(config.run_dir)):
             raise LaunchError(f"--storage {config.storage} overlaps --run-dir {config.run_dir}: the copies would "
                               "replace the run's live files; give a place outside the run directory")
         storage = RunStorage(config.storage)
         storage.check()  # raises StorageError
         owner = storage.owner()
-        if owner and not _continues(config, owner):
+        if owner and not _continues(config, continuation, owner):
             raise LaunchError(f"--storage {config.storage} holds another run's copy (run {owner}): continue that run "
                               f"with --resume {config.storage}, or choose another --storage")
 
 
-def _continues(config: Config, owner: str) -> bool:
+def _continues(config: Config, continuation: Continuation | None, owner: str) -> bool:
     """Whether this launch continues the run that owns the storage (resuming it from there,
     or from a checkpoint it wrote)."""
-    if not config.resume:
+    if continuation is None:
         return False
     if is_uri(config.resume):
         return config.resume.rstrip("/") == config.storage.rstrip("/")
-    return checkpoint.load(config.resume).run_id == owner
+    return continuation.checkpoint.run_id == owner
 
 
 def absolute_paths(config: Config) -> Config:
     """Actors do not run in the launcher's working directory: give them absolute paths."""
-    return config.replace(**{name: os.path.abspath(value) for name in ("run_dir", "resume", "stimuli", "storage",
-                                                                       "grpc_token_file", "grpc_tls_cert",
-                                                                       "grpc_tls_key")
-                             if (value := getattr(config, name)) and not is_uri(value)})
-
-
-def _layout():
-    from aec_dist.learner.networks import AECNet
-
-    return AECNet().layout
+    return config.replace(**{name: absolute(name, getattr(config, name)) for name in PATH_FIELDS})
 
 
 def connect(address: str) -> tuple[str, str]:
@@ -189,32 +161,55 @@ class RunDirLock:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser("python -m aec_dist.launch", __doc__.strip().splitlines()[0])
-    config = config_from_args(parser.parse_args(argv), parser)
+    parser.add_argument("--override", action="append", default=[], metavar="FIELD=VALUE",
+                        help="with --resume: change a field of the run's definition (recorded in run.json); "
+                             "repeatable (docs/operations.md)")
+    args = parser.parse_args(argv)
+    command = "python -m aec_dist.launch " + shlex.join(sys.argv[1:] if argv is None else argv)
     console = Console()
+    continuation = None
     try:
-        check_inputs(config)  # before absolute_paths, so errors name the paths as the user typed them
+        typed = typed_values(args)
+        if typed.get("resume"):
+            continuation = resume.plan(typed, args.override)
+            continuation.command = command
+            config = continuation.config
+        elif args.override:
+            raise ConfigError("--override changes a continued run's definition: it goes with --resume")
+        else:
+            config = Config.from_dict(typed, source=args.config or "flags")
+        check_inputs(config, continuation)  # before absolute_paths, so errors name the paths as the user typed them
         lock = RunDirLock(config.run_dir)
-    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError, PrecisionError) as e:
+    except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError, PrecisionError,
+            resume.ResumeError) as e:
+        if continuation is not None:
+            continuation.discard()
         console.error(str(e))
         return 2
-    if is_uri(config.resume):  # the run directory is ours now: fetch the run into it
+    if continuation is not None:
+        for note in continuation.notes(resolve_precision(config.precision)):
+            console.line(note)
+    if continuation is not None and continuation.fetched is not None:  # the run directory is ours now
         try:
-            fetched = RunStorage(config.resume).download_run(Path(config.run_dir))
-            checkpoint.load(config.run_dir, expected_layout=_layout())
-        except Exception as e:  # noqa: BLE001 - a bad checkpoint, or any of pyarrow's errors
+            fetched = RunStorage(config.resume).download_run(Path(config.run_dir), skip=(checkpoint.FILE_NAME,))
+            shutil.move(str(continuation.fetched), Path(config.run_dir) / checkpoint.FILE_NAME)
+        except Exception as e:  # noqa: BLE001 - any of pyarrow's errors
             console.error(f"cannot resume from {config.resume}: {e}")
+            continuation.discard()
             lock.release()
             return 2
-        console.line(f"fetched {', '.join(fetched)} from {config.resume}")
+        console.line(f"fetched {', '.join([checkpoint.FILE_NAME, *fetched])} from {config.resume}")
         config = config.replace(resume=config.run_dir)
     try:
-        return _run(absolute_paths(config), console)
+        return _run(absolute_paths(config), console, continuation, command)
     finally:
+        if continuation is not None:
+            continuation.discard()
         lock.release()
 
 
-def _run(config: Config, console: Console) -> int:
-    launcher = Launcher(config)
+def _run(config: Config, console: Console, continuation: Continuation | None = None, command: str = "") -> int:
+    launcher = Launcher(config, continuation=continuation, command=command)
     stop_signals: list[int] = []
 
     def on_signal(signum, frame):

@@ -18,6 +18,7 @@ import json
 import threading
 import time
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 CHECKPOINT = "checkpoint.pt"
 OWNER = "aec_dist_run.json"
@@ -35,6 +36,34 @@ def is_uri(text: str) -> bool:
     return "://" in text
 
 
+CREDENTIAL_KEYS = ("access_key", "secret_key", "session_token")
+"""pyarrow's S3 URI options that carry credentials."""
+
+
+def check_uri(flag: str, uri: str) -> None:
+    """Refuse credentials inside a storage URI (s3://KEY:SECRET@bucket/..., ?secret_key=...):
+    the URI is written to run.json, checkpoints, summaries and logs, and served by the status."""
+    if not is_uri(uri):
+        return
+    parts = urlsplit(uri)
+    if parts.username or parts.password or set(parse_qs(parts.query)) & set(CREDENTIAL_KEYS):
+        raise StorageError(f"--{flag}: the URI holds credentials, which would be written to run.json, checkpoints "
+                           "and logs and shown by the status: give them to the storage library instead (for S3: "
+                           "AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_SESSION_TOKEN, a profile or a role)")
+
+
+def local_path(uri: str) -> Path | None:
+    """The local folder a storage names (a path, or a file:// URI, which pyarrow maps to the
+    local filesystem), else None (s3://, gs://, ...)."""
+    if not is_uri(uri):
+        return Path(uri)
+    if uri.startswith("file://"):
+        from urllib.parse import unquote, urlsplit
+
+        return Path(unquote(urlsplit(uri).path))
+    return None
+
+
 class RunStorage:
     """The files of one run at `uri` (a folder, created when first written)."""
 
@@ -44,6 +73,8 @@ class RunStorage:
         except ImportError as e:  # pragma: no cover - a dependency of the project
             raise StorageError("--storage needs pyarrow") from e
         self.uri = uri
+        self.local = local_path(uri)
+        """The local folder it is (a path or file:// URI): written to temporary names and moved."""
         try:
             self.fs, self.root = fs.FileSystem.from_uri(uri if is_uri(uri) else str(Path(uri).resolve()))
         except Exception as e:  # noqa: BLE001 - pyarrow raises several kinds for a bad URI
@@ -90,15 +121,15 @@ class RunStorage:
 
     def upload(self, local: Path, name: str | None = None, run_id: str = "") -> None:
         """Copy one local file there (written whole, then visible: S3 and GCS objects appear
-        at close; a local path is written to a temporary name and moved); with run_id, only
-        while the storage is that run's."""
+        at close; a local path or file:// URI is written to a temporary name and moved); with
+        run_id, only while the storage is that run's."""
         if run_id:
             self.check_owner(run_id)
         name = name or local.name
         parent = Path(name).parent
         with self._lock:
             self.fs.create_dir(self._path(str(parent)) if str(parent) != "." else self.root, recursive=True)
-            tmp = self._path(str(parent / f".{Path(name).name}.part")) if not is_uri(self.uri) else self._path(name)
+            tmp = self._path(str(parent / f".{Path(name).name}.part")) if self.local is not None else self._path(name)
             with local.open("rb") as src, self.fs.open_output_stream(tmp) as out:
                 while chunk := src.read(1 << 22):
                     out.write(chunk)
@@ -123,8 +154,18 @@ class RunStorage:
         info = self.fs.get_file_info(self._path(name))
         return info.type == self._fs_module.FileType.File
 
-    def download_run(self, run_dir: Path) -> list[str]:
-        """Fetch the run's files into run_dir; returns the names fetched."""
+    def download(self, name: str, local: Path) -> None:
+        """One file, written to a temporary name and moved: an interrupted fetch leaves no partial file."""
+        local.parent.mkdir(parents=True, exist_ok=True)
+        part = local.with_name(f".{local.name}.part")
+        with self.fs.open_input_stream(self._path(name)) as src, part.open("wb") as out:
+            while chunk := src.read(1 << 22):
+                out.write(chunk)
+        part.replace(local)
+
+    def download_run(self, run_dir: Path, skip: tuple[str, ...] = ()) -> list[str]:
+        """Fetch the run's files into run_dir (not run.json: the continuation writes its own
+        lineage, nor those in `skip`); returns the names fetched."""
         run_dir.mkdir(parents=True, exist_ok=True)
         fetched = []
         names = [CHECKPOINT, *LOGS]
@@ -132,11 +173,8 @@ class RunStorage:
         names += [f"tensorboard/{Path(i.path).name}" for i in self.fs.get_file_info(selector)
                   if i.type == self._fs_module.FileType.File]
         for name in names:
-            if name != "run.json" and self.exists(name):
-                (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
-                with self.fs.open_input_stream(self._path(name)) as src, (run_dir / name).open("wb") as out:
-                    while chunk := src.read(1 << 22):
-                        out.write(chunk)
+            if name != "run.json" and name not in skip and self.exists(name):
+                self.download(name, run_dir / name)
                 fetched.append(name)
         return fetched
 

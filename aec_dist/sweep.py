@@ -29,11 +29,10 @@ import os
 import signal
 import sys
 import time
-import typing
 from pathlib import Path
 
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, worker_cpus
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, parse_value, worker_cpus
 from aec_dist.hardware import machine
 from aec_dist.interfaces import Status
 from aec_dist.learner.checkpoint import CheckpointError
@@ -42,6 +41,7 @@ from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, table, write_summary
 from aec_dist.run.console import Console
 from aec_dist.run.driver import RunFailed, grpc_host, serve_status, train
 from aec_dist.run.launcher import Launcher, LaunchError, with_learner_device
+from aec_dist.run.resume import Continuation
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 from aec_dist.status_service import resolve_token
@@ -81,7 +81,7 @@ def parse_seeds(text: str) -> list[int]:
 
 def parse_grid(items: list[str]) -> dict[str, list]:
     """["lr=1e-4,5e-4", ...] -> {field: [typed values]}, each value checked by Config."""
-    hints, names = typing.get_type_hints(Config), {f.name for f in dataclasses.fields(Config)}
+    names = {f.name for f in dataclasses.fields(Config)}
     grid: dict[str, list] = {}
     for item in items:
         field, sep, values = item.partition("=")
@@ -91,24 +91,11 @@ def parse_grid(items: list[str]) -> dict[str, list]:
         if field not in names or field in PER_TRIAL:
             raise SweepError(f"--grid {field}: not a config field a sweep can vary"
                              + (" (use --seeds / --reward)" if field in ("seed", "reward") else ""))
-        grid[field] = [_typed(field, hints[field], v.strip()) for v in values.split(",")]
+        try:
+            grid[field] = [parse_value(field, v.strip()) for v in values.split(",")]
+        except ConfigError as e:
+            raise SweepError(f"--grid {e}") from None
     return grid
-
-
-def _typed(field: str, hint, text: str):
-    try:
-        if hint is bool:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            value = text.lower() in ("true", "1")
-        elif typing.get_origin(hint) is typing.Literal:
-            value = text
-        else:
-            value = hint(text)
-        Config(**{field: value})  # the field's own checks
-    except (ValueError, TypeError, ConfigError) as e:
-        raise SweepError(f"--grid {field}: bad value {text!r}" + (f" ({e})" if str(e) else "")) from None
-    return value
 
 
 def trials(seeds: list[int], rewards: list[str], grid: dict[str, list]) -> list[dict]:
@@ -144,7 +131,7 @@ def run_trial(params: dict) -> None:
 
     from aec_dist.learner import checkpoint
 
-    cfg = Config.from_dict(params["configs"][params["trial"]])
+    cfg = Config.from_stored(params["configs"][params["trial"]])[0]
     run_dir = Path(cfg.run_dir)
     done_file = run_dir / TRIAL_FILE
     if done_file.is_file():  # finished before an interruption that Tune did not see end
@@ -153,11 +140,14 @@ def run_trial(params: dict) -> None:
     if stop_file(cfg).is_file():  # (an error, so that --resume runs it)
         raise RuntimeError(f"trial {run_dir.name} not started: the sweep was stopped")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if (run_dir / checkpoint.FILE_NAME).is_file():
-        cfg = cfg.replace(resume=str(run_dir))  # an interrupted trial continues
+    continuation = None
+    if (run_dir / checkpoint.FILE_NAME).is_file():  # an interrupted trial continues, with its stored definition
+        cfg = cfg.replace(resume=str(run_dir))
+        continuation = Continuation(config=cfg, checkpoint=checkpoint.load(run_dir), source=str(run_dir),
+                                    command=f"python -m aec_dist.sweep (trial {run_dir.name} restored)")
     lock = launch.RunDirLock(cfg.run_dir)
     try:
-        result = _train(cfg, ray.util.get_current_placement_group())
+        result = _train(cfg, ray.util.get_current_placement_group(), continuation)
         result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"]), machine=machine())
         done_file.write_text(json.dumps(result) + "\n")
     finally:
@@ -165,13 +155,14 @@ def run_trial(params: dict) -> None:
     tune.report(_final_metrics(result))
 
 
-def _train(cfg: Config, reserved) -> dict:
+def _train(cfg: Config, reserved, continuation: Continuation | None) -> dict:
     """The trial's run, from start (or its checkpoint) to the final evaluation: the same
     sequence as a launch (run.driver), its status on gRPC, its progress reported to Tune."""
     from ray import tune
 
     run_dir = Path(cfg.run_dir)
-    launcher = Launcher(cfg, reserved=reserved)
+    launcher = Launcher(cfg, reserved=reserved, continuation=continuation,
+                        command=f"python -m aec_dist.sweep (trial {run_dir.name})")
     console = Console()
     status_server, address = serve_status(launcher, cfg, resolve_token(cfg.run_dir))
     (run_dir / GRPC_ADDRESS_FILE).write_text(address + "\n")
@@ -291,11 +282,11 @@ def tuner(sweep_dir: Path, spec: dict, restore: bool):
     from ray import tune
 
     def resources(params: dict):
-        return tune.PlacementGroupFactory([{}] + trial_cpus(Config.from_dict(params["configs"][params["trial"]])),
+        return tune.PlacementGroupFactory([{}] + trial_cpus(Config.from_stored(params["configs"][params["trial"]])[0]),
                                           strategy="PACK")
 
     trainable = tune.with_resources(run_trial, resources)
-    base = Config.from_dict(spec["base"])
+    base = Config.from_stored(spec["base"])[0]
     # the trial's name is the one varied parameter (Tune's table shows it); its config is looked up
     space = {"trial": tune.grid_search([t["name"] for t in spec["trials"]]),
              "configs": {t["name"]: trial_config(base, t, sweep_dir).persistable() for t in spec["trials"]},
@@ -344,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     except (SweepError, ConfigError, StimulusError, CheckpointError, LaunchError, PrecisionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    base = Config.from_dict(spec["base"])
+    base = Config.from_stored(spec["base"])[0]
     try:
         how, dashboard = launch.connect(base.address)
     except LaunchError as e:

@@ -53,12 +53,12 @@ class SimulatorWorker:
         self.buffer = ReplayBuffer(config.buffer_size, patches=not self.learner_mode)
         self.restarts = 0  # as the server counts them: a new process cannot know
         hello = ray.get(self._register())
-        if hello["mirror"] is not None:  # a restarted worker keeps its experience
-            self.buffer.add(**hello["mirror"])
+        if hello["mirror"] is not None:  # a restarted worker (or a continued run's) keeps its experience
+            self.buffer.load_state(hello["mirror"])
         self.schedule = Schedule(config.perturb)
         self._perturb(hello["perturbation"])  # the state the run is in now (a restart, a resize)
         self.restarts = hello["restarts"]
-        self.rng = worker_rng(config.seed, index, self.restarts)
+        self.rng = worker_rng(config.seed, index, self.restarts, hello["resumed_at"])
         self.weights = WeightsClient(self.net)
         self._adopt(*ray.get(self.server.latest.remote()))
 
@@ -76,7 +76,7 @@ class SimulatorWorker:
         if self.weights.update(tag, ref) == "restarted":
             # the new server knows nothing of this worker: introduce it (and its restart count), send the buffer
             self._register()
-            restored = self.server.restore_mirror.remote(self.index, **self.buffer.contents())
+            restored = self.server.restore_mirror.remote(self.index, self.buffer.state())
             if self.learner_mode:  # the learner gathers this worker's next batch from it: wait
                 ray.get(restored)
 

@@ -61,10 +61,14 @@ class Agent:
         return Look(q=q, loss=losses)  # type: ignore[arg-type]
 
 
-def worker_rng(seed: int, index: int, restarts: int = 0) -> np.random.Generator:
+def worker_rng(seed: int, index: int, restarts: int = 0, resumed_at: int = 0) -> np.random.Generator:
     """Worker `index`'s random stream: episodes, exploration, batches (the single-process
-    trainer is worker 0). A restarted worker draws a new stream, not its first episodes again."""
-    return np.random.default_rng([seed, index] + ([restarts] if restarts else []))
+    trainer is worker 0). A restarted worker draws a new stream, not its first episodes again,
+    and so does every worker of a continued run (resumed_at: the episodes of the checkpoint it
+    continues): two continuations of one checkpoint draw alike, none replays the run's draws.
+    (A fresh run's streams are those of earlier releases.)"""
+    key = [seed, index] + ([restarts, resumed_at] if resumed_at else [restarts] if restarts else [])
+    return np.random.default_rng(key)
 
 
 def choose(q: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:

@@ -3,13 +3,17 @@ validation. A corrupt, truncated or mismatched file is a CheckpointError naming 
 
 Format: a torch zip file (loaded with weights_only=True, so loading runs no pickled
 code) holding tensors and plain values, plus a SHA-256 of the tensors' bytes, checked
-on load (torch's zip reader does not check its records' contents).
+on load (torch's zip reader does not check its records' contents). Optional parts have
+their own digest, so a reader that predates them checks the rest alike: the averaged
+weights, the replay buffers (per worker, as ReplayBuffer.state() gives them) and the
+random streams' states (JSON: numpy's 128-bit PCG64 states are plain ints there).
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -46,6 +50,15 @@ class Checkpoint:
     """The run that wrote it (a restarted parameter server reloads only its own run's)."""
     averaged: np.ndarray | None = None
     """The Polyak-averaged weights of the tested policy (--ema-decay); None without."""
+    replay: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    """Each worker's replay buffer (ReplayBuffer.state(): its slots as they are), by worker
+    index (the single-process trainer is worker 0): learning state, as Adam's moments are."""
+    streams: dict[str, Any] = field(default_factory=dict)
+    """The random streams' states where they can be restored exactly (the single-process
+    trainer's: its generator, the environment's, the crop on the screen); JSON-able."""
+    filled: list[str] = field(default_factory=list)
+    """The config fields the stored config lacked (written before they existed): filled with
+    the values that reproduce its old behaviour (Config.from_stored)."""
 
     def tested_weights(self, raw: bool = False) -> tuple[np.ndarray, str]:
         """(weights, "averaged" or "raw"): the tested policy's (the averaged ones where the
@@ -56,7 +69,7 @@ class Checkpoint:
 def _digest(tensors: list[torch.Tensor]) -> str:
     h = hashlib.sha256()
     for t in tensors:
-        h.update(t.contiguous().numpy().tobytes())
+        h.update(t.contiguous().numpy())  # the buffer itself: no copy of a replay's ~25 MB per worker
     return h.hexdigest()
 
 
@@ -78,6 +91,12 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
     if ckpt.averaged is not None:  # its own digest: a reader that predates it checks the rest alike
         averaged = torch.from_numpy(np.ascontiguousarray(ckpt.averaged, dtype=np.float32))
         payload.update(averaged=averaged, averaged_sha256=_digest([averaged]))
+    if ckpt.replay:
+        replay = {str(w): {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in state.items()}
+                  for w, state in sorted(ckpt.replay.items())}
+        payload.update(replay=replay, replay_sha256=_digest(_replay_tensors(replay)))
+    if ckpt.streams:
+        payload["streams"] = json.dumps(ckpt.streams)
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -96,6 +115,10 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _replay_tensors(replay: dict) -> list[torch.Tensor]:
+    return [t for _, state in sorted(replay.items()) for _, t in sorted(state.items())]
 
 
 def resolve(path: str | Path) -> Path:
@@ -150,10 +173,20 @@ def load(path: str | Path, expected_layout: list[tuple[str, tuple[int, ...]]] | 
                 or _digest([averaged]) != payload.get("averaged_sha256")):
             raise CheckpointError(f"{path} is corrupt: its averaged weights do not match their shape or checksum")
         averaged = averaged.numpy().copy()
+    replay = payload.get("replay") or {}
     try:
-        config = Config.from_dict(payload["config"], source=str(path))
+        if replay and _digest(_replay_tensors(replay)) != payload.get("replay_sha256"):
+            raise ValueError("checksum")
+        replay = {int(w): {k: t.numpy().copy() for k, t in state.items()} for w, state in replay.items()}
+        streams = json.loads(payload.get("streams") or "{}")
+    except (AttributeError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path} is corrupt: its replay buffers or random streams do not match their checksum "
+                              f"or format ({e})") from e
+    try:
+        config, filled = Config.from_stored(payload["config"], source=str(path))
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{path} has an invalid config: {e}") from e
     return Checkpoint(config=config, version=version, weights=weights.numpy().copy(),
                       adam={"step": step, "exp_avg": m, "exp_avg_sq": v}, layout=layout,
-                      counters={k: int(c) for k, c in counters.items()}, run_id=run_id, averaged=averaged)
+                      counters={k: int(c) for k, c in counters.items()}, run_id=run_id, averaged=averaged,
+                      replay=replay, streams=streams, filled=filled)

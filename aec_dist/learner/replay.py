@@ -41,10 +41,25 @@ class ReplayBuffer:
         self._next = int(slots[-1] + 1) % self.capacity if len(slots) else self._next
         self.size = min(self.size + len(slots), self.capacity)
 
-    def contents(self) -> dict[str, np.ndarray]:
-        """Copies of the stored transitions, oldest first (the arguments of `add`)."""
-        order = (np.arange(self.size) + (self._next if self.size == self.capacity else 0)) % self.capacity
-        return {"magno": self.magno[order], "actions": self.actions[order], "rewards": self.rewards[order]}
+    def state(self) -> dict[str, np.ndarray]:
+        """Copies of the stored transitions in their slots, and the next slot to write: with
+        `load_state`, a buffer that draws the same batches from the same stream (a checkpoint's,
+        a restarted worker's, the learner's mirror of a worker's buffer)."""
+        n = self.size
+        return {"magno": self.magno[:n].copy(), "actions": self.actions[:n].copy(), "rewards": self.rewards[:n].copy(),
+                "next": np.array([self._next], np.int64)}
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        """Hold exactly what `state` describes (ValueError for one that does not fit this buffer)."""
+        n, nxt = len(state["actions"]), int(np.asarray(state["next"]).reshape(-1)[0])
+        if (n > self.capacity or state["magno"].shape != (n, *self.magno.shape[1:]) or state["rewards"].shape != (n, 3)
+                or state["actions"].shape != (n, 3) or not 0 <= nxt < max(self.capacity, 1)
+                or (n < self.capacity and nxt != n)):
+            raise ValueError(f"a replay state of {n} transitions does not fit a buffer of {self.capacity}")
+        self.magno[:n], self.actions[:n], self.rewards[:n] = state["magno"], state["actions"], state["rewards"]
+        if self.patches is not None and n:
+            self.patches[:, :n] = pixel_patches(self.magno[:n]).numpy()
+        self.size, self._next = n, nxt
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
         """`batch_size` draws, uniform over the stored transitions, with replacement: a

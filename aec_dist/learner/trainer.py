@@ -2,7 +2,9 @@
 
 It is the reference the distributed trainer is measured and checked against, and what
 tests train with. Same seed, same config: the same weights, bit for bit (one process,
-deterministic torch CPU kernels at a fixed thread count).
+deterministic torch CPU kernels at a fixed thread count); and a run checkpointed, restored
+and trained on is that run, bit for bit: the checkpoint holds its replay buffer and the
+states of its random streams.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from aec_dist.learner.networks import init_weights
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor_at
 from aec_dist.logs import Logger
-from aec_dist.sim.env import BinocularHeadEnv
+from aec_dist.sim.env import BinocularHeadEnv, generator
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.perturb import Schedule
 
@@ -126,16 +128,23 @@ class Trainer:
 
     # --- checkpoints ---
     def checkpoint(self) -> checkpoint.Checkpoint:
+        """Everything the next episodes depend on: weights, Adam, the averaged weights, the
+        replay buffer (as worker 0's) and the random streams (between episodes)."""
+        streams = {"rng": self.rng.bit_generator.state, "env": self.env.stream_state(), "seeded": self._seeded}
         return checkpoint.Checkpoint(config=self.config, version=self.version, weights=self.flat.copy(),
                                      adam=self.adam.state_dict(), layout=self.net.layout,
                                      counters={"episodes": self.episodes},
-                                     averaged=None if self.average is None else self.average.avg.copy())
+                                     averaged=None if self.average is None else self.average.avg.copy(),
+                                     replay={0: self.buffer.state()}, streams=streams)
 
     def save(self, path: str | Path) -> Path:
         return checkpoint.save(self.checkpoint(), path)
 
     def restore(self, ckpt: checkpoint.Checkpoint) -> None:
-        """Weights, Adam state and counters (the replay buffer and RNG start afresh)."""
+        """Go on from `ckpt` as the run it was taken from would have: weights, Adam state,
+        counters, replay buffer and random streams. From a checkpoint without streams (a
+        distributed run's) the stream is a new one, keyed on its episode count: no draw of the
+        run's first episodes is made again; without a replay buffer, the buffer starts empty."""
         self.flat = ckpt.weights.copy()
         self.net.set_flat(self.flat)
         self.adam.load_state_dict(ckpt.adam)
@@ -144,6 +153,14 @@ class Trainer:
             self.average = Polyak(self.flat if ckpt.averaged is None else ckpt.averaged, self.config.ema_decay,
                                   updates=ckpt.version)
         self.episodes = ckpt.counters.get("episodes", 0)
+        if 0 in ckpt.replay:
+            self.buffer.load_state(ckpt.replay[0])
+        if ckpt.streams:
+            self.rng = generator(ckpt.streams["rng"])
+            self.env.restore_stream(ckpt.streams["env"])
+            self._seeded = bool(ckpt.streams["seeded"])
+        else:
+            self.rng, self._seeded = worker_rng(self.config.seed, 0, 0, resumed_at=self.episodes), False
 
     def close(self) -> None:
         self.env.close()

@@ -7,12 +7,27 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.storage import RunStorage, Syncer
+
+
+@dataclass
+class Snapshot:
+    """What a checkpoint saves, copied under the server's lock as one version's state."""
+
+    version: int
+    counters: dict[str, int]
+    state: Any
+    """The applier's part (weights, Adam, averaged weights; or the shards' pending states)."""
+    replay: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    """Each worker's mirrored replay buffer (Mirrors.states())."""
 
 
 class Durability:
@@ -35,17 +50,16 @@ class Durability:
         self.syncer = (Syncer(self.storage, Path(config.run_dir), config.storage_sync_s, run_id)
                        if self.storage is not None else None)
 
-    def save(self, snapshot: tuple) -> dict:
-        """snapshot: (version, counters, the applier's snapshot), taken under the server's lock."""
-        version, counters, state = snapshot
+    def save(self, snapshot: Snapshot) -> dict:
+        version = snapshot.version
         with self._lock:
             if version < self.last["version"] and self.last["path"]:
                 return dict(self.last)  # a newer one is saved already
             try:
-                weights, adam, averaged = self.state(state)  # sharded: gathered from the shards
+                weights, adam, averaged = self.state(snapshot.state)  # sharded: gathered from the shards
                 ckpt = checkpoint.Checkpoint(config=self.config, version=version, weights=weights, adam=adam,
-                                             layout=self.layout, counters=counters, run_id=self.run_id,
-                                             averaged=averaged)
+                                             layout=self.layout, counters=snapshot.counters, run_id=self.run_id,
+                                             averaged=averaged, replay=snapshot.replay)
                 path = checkpoint.save(ckpt, self.path)
             except OSError as e:  # a full or failing disk: the previous checkpoint is intact (atomic rename)
                 self.last["error"] = f"version {version} not saved: {e.strerror or e}"

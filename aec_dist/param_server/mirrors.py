@@ -29,15 +29,20 @@ class Mirrors:
             self._buffers[worker] = ReplayBuffer(self.capacity, patches=self.patches)
         self._buffers[worker].add(magno, actions, rewards)
 
-    def restore(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
-        """A worker's whole buffer again (it re-uploads it after this server restarted)."""
+    def restore(self, worker: int, state: dict[str, np.ndarray]) -> None:
+        """A worker's whole buffer again, slot for slot (ReplayBuffer.state(): the worker's own
+        after this server restarted, or a checkpoint's), so that it and its mirror draw alike."""
         buffer = ReplayBuffer(self.capacity, patches=self.patches)
-        buffer.add(magno, actions, rewards)
+        buffer.load_state(state)
         self._buffers[worker] = buffer
 
-    def contents(self, worker: int) -> dict[str, np.ndarray] | None:
+    def state(self, worker: int) -> dict[str, np.ndarray] | None:
         buffer = self._buffers.get(worker)
-        return buffer.contents() if buffer is not None else None
+        return buffer.state() if buffer is not None else None
+
+    def states(self) -> dict[int, dict[str, np.ndarray]]:
+        """Every mirror's state (copies): what a checkpoint keeps."""
+        return {worker: buffer.state() for worker, buffer in sorted(self._buffers.items())}
 
     def size(self, worker: int) -> int:
         buffer = self._buffers.get(worker)

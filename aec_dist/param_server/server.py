@@ -49,7 +49,7 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, init_weights
 from aec_dist.learner.update import Adam, lr_factor_at
 from aec_dist.param_server import appliers
-from aec_dist.param_server.durability import Durability
+from aec_dist.param_server.durability import Durability, Snapshot
 from aec_dist.param_server.mirrors import Mirrors
 from aec_dist.param_server.policy import StalenessBound
 from aec_dist.param_server.recorder import Recorder, merged_curve
@@ -74,7 +74,7 @@ class ParameterServer:
         self.layout, self.n_params = net.layout, net.n_params
         adam = Adam(net.sizes, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DropReason},
-                         "restarts": 0}
+                         "restarts": 0, "resumed_at": 0}
         restarted = _restarted_by_ray()
         source, ckpt = restore_source(self.ckpt_path, run_id, resume, self.layout)
         self.restored_from, averaged = str(source or ""), None
@@ -82,11 +82,16 @@ class ParameterServer:
             flat, self.version, averaged = ckpt.weights, ckpt.version, ckpt.averaged
             adam.load_state_dict(ckpt.adam)
             self.counters.update(ckpt.counters)
+            if ckpt.run_id != run_id:  # a continuation (not a restart): its workers' streams start anew here
+                self.counters["resumed_at"] = self.counters["episodes"]
         else:
             flat, self.version = init_weights(config.seed)[1].flat, 0
         if restarted:  # counted with or without a checkpoint to restart from
             self.counters["restarts"] += 1
         self.mirrors = Mirrors(config.buffer_size, patches=config.mode == "learner")
+        for worker, state in (ckpt.replay.items() if ckpt is not None else ()):
+            if worker < config.workers:  # (a continuation with fewer workers leaves the others' behind)
+                self.mirrors.restore(worker, state)
         self.applier = appliers.create(config, net, flat, adam, averaged, self.version, self.mirrors)
         self.node = ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
         self.stop_requested = False
@@ -100,8 +105,10 @@ class ParameterServer:
                                      version=self.version, restarted=restarted)
         self.recorder = Recorder(self.run_dir, run_id, self.counters["episodes"], restored=source is not None,
                                  tensorboard=config.tensorboard, save=self.durability.save, background=background_writes)
-        self.log_gap = max(0, self.counters["episodes"] - self.recorder.logged_to) if source else 0
-        """Episodes the checkpoint holds that its log lost (the log can only be behind it)."""
+        in_place = source is not None and Path(source).resolve() == self.ckpt_path.resolve()
+        self.log_gap = max(0, self.counters["episodes"] - self.recorder.logged_to) if in_place else 0
+        """Episodes the checkpoint holds that its log lost (the log can only be behind it); a
+        continuation into a new run directory starts a new log, with no gap to speak of."""
         self._published: tuple[int, list] | None = None
         self.publish_interval_s = publish_interval_s
         self._published_at, self._put_s = 0.0, 0.0
@@ -233,14 +240,16 @@ class ParameterServer:
         --perturb change in force."""
         with self._lock:
             count = self.workers.register(worker, node, pid, restarts, self.mirrors.size(worker))
-            return {"restarts": count, "mirror": self.mirrors.contents(worker),
-                    "perturbation": self.schedule.index_at(self.counters["episodes"])}
+            return {"restarts": count, "mirror": self.mirrors.state(worker),
+                    "perturbation": self.schedule.index_at(self.counters["episodes"]),
+                    "resumed_at": self.counters["resumed_at"]}
 
     @ray.method(concurrency_group="control")
-    def restore_mirror(self, worker: int, magno: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
-        """A worker re-uploading its buffer after this server restarted (mirrors are not checkpointed)."""
+    def restore_mirror(self, worker: int, state: dict[str, np.ndarray]) -> None:
+        """A worker re-uploading its buffer after this server restarted (ReplayBuffer.state(): the
+        checkpoint's copy is older than the worker's own)."""
         with self._lock:
-            self.mirrors.restore(worker, magno, actions, rewards)
+            self.mirrors.restore(worker, state)
 
     @ray.method(concurrency_group="control")
     def set_workers(self, count: int, removed: list[int]) -> None:
@@ -263,12 +272,13 @@ class ParameterServer:
         with self._lock:
             snapshot = self._snapshot()
         if not self.recorder.drain():
-            return self.durability.refused(snapshot[0], f"the log is behind ({self.recorder.error})")
+            return self.durability.refused(snapshot.version, f"the log is behind ({self.recorder.error})")
         return self.durability.save(snapshot)
 
-    def _snapshot(self) -> tuple:
-        """Under the lock: this version's state (copies, or the shards' pending states) and counters."""
-        return self.version, dict(self.counters), self.applier.snapshot(self.version)
+    def _snapshot(self) -> Snapshot:
+        """Under the lock: this version's state (copies, or the shards' pending states), counters
+        and replay buffers (~25 MB a worker at the defaults: docs/operations.md)."""
+        return Snapshot(self.version, dict(self.counters), self.applier.snapshot(self.version), self.mirrors.states())
 
     @ray.method(concurrency_group="control")
     def request_stop(self) -> None:

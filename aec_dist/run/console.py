@@ -87,11 +87,12 @@ class Console:
         self.line(f"checkpoint: {ckpt['path']} (version {ckpt['version']})"
                   + (f"; stopped by {stop_reason}" if stop_reason else ""))
         played = status.episodes - first_episodes
+        # a continuation takes the run's definition and settings from its checkpoint: the folder is enough
+        more = f" --episodes N (N > {status.episodes})" if completed else ""
         self.line(f"{'done' if completed else 'stopped'}: {played} episodes in {elapsed / 60:.1f} min "
                   f"({played / max(elapsed, 1e-9):.2f} episodes/s, evaluations included). Next: python -m "
                   f"aec_dist.evaluate {config.run_dir} --out {config.run_dir}/report;  tensorboard --logdir "
-                  f"{config.run_dir};  continue: python -m aec_dist.launch --resume {config.run_dir} --run-dir "
-                  f"{config.run_dir} --episodes N")
+                  f"{config.run_dir};  continue: python -m aec_dist.launch --resume {config.run_dir}{more}")
 
     def failed(self, what: str, ckpt: dict | None, run_dir: str) -> None:
         self.error(what)

@@ -6,19 +6,19 @@ shows. Its state is a RunState (one lock, read by the gRPC service's threads).""
 from __future__ import annotations
 
 import collections
-import json
 import threading
 import time
 import uuid
-from pathlib import Path
 from typing import Any
 
 from aec_dist.config import MAX_WORKERS, Config, ConfigError, worker_cpus
 from aec_dist.interfaces import Status
+from aec_dist.learner.update import resolve_precision
 from aec_dist.param_server.mirrors import mirror_bytes
 from aec_dist.param_server.policy import check_staleness_bound, staleness_bound, staleness_warning
 from aec_dist.run.evaluations import Evaluations
 from aec_dist.run.pool import PlacementError, WorkerPool
+from aec_dist.run.resume import Continuation, write_run_json
 from aec_dist.run.state import RunState, ServerHealth, WorkerHealth
 
 STOP_TIMEOUT_S = 20.0
@@ -75,8 +75,13 @@ def with_learner_device(config: Config, node_gpus: float | None = None) -> Confi
 
 
 class Launcher:
-    def __init__(self, config: Config, run_id: str | None = None, reserved: Any = None):
-        self.config = config
+    def __init__(self, config: Config, run_id: str | None = None, reserved: Any = None,
+                 continuation: Continuation | None = None, command: str = ""):
+        self.config, self.command = config, command
+        """command: the command line that started the run, for run.json."""
+        self.continuation = continuation
+        """What a --resume continues (resume.plan): recorded in run.json; None for a fresh run,
+        or a sweep trial restored from its own checkpoint (its stored definition is the trial's)."""
         self.reserved = reserved
         """A placement group reserved for the run by its caller (a sweep's trial): bundle i is
         worker i's CPU, and in learner mode bundle `workers` is the server's; fixed size."""
@@ -120,8 +125,7 @@ class Launcher:
         try:
             if not learner:
                 self.pool.place()
-            (Path(cfg.run_dir) / "run.json").write_text(json.dumps(
-                {"run_id": self.run_id, "started": time.time(), "config": cfg.persistable()}, indent=1) + "\n")
+            write_run_json(cfg, self.run_id, self.continuation, resolve_precision(cfg.precision), self.command)
             # in learner mode the server takes its CPUs on this node (the run directory's) first
             self.server = server.create(cfg, self.run_id, cfg.resume, node,
                                         bundle=(self.reserved, cfg.workers) if learner and self.reserved else None)

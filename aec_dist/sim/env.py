@@ -28,6 +28,13 @@ from aec_dist.sim.stimuli import StimulusSet, make_texture
 CONTROLLED_OPTIONS = {"stimulus", "distance", "pan_error", "tilt_error", "vergence_error"}
 
 
+def generator(state: dict[str, Any]) -> np.random.Generator:
+    """A numpy Generator in the state `bit_generator.state` gave (a JSON round trip keeps it)."""
+    bits = getattr(np.random, state["bit_generator"])()
+    bits.state = state
+    return np.random.Generator(bits)
+
+
 def observation(magno: np.ndarray) -> dict[str, np.ndarray]:
     parvo = parvo_of_magno(magno)
     return {"parvo_fine": parvo[0], "parvo_coarse": parvo[1],
@@ -83,6 +90,7 @@ class BinocularHeadEnv(gym.Env):
         self._test_textures: dict[int, tuple[np.ndarray, str]] = {}
         self._turns_left: list[int] = []
         self._crop_name = ""
+        self._crop_state: dict | None = None  # the stream's state where it drew the crop on the screen
         self.textures_loaded = 0
         """Training crops loaded so far (the episode's crop, with stimulus_name, for the logs)."""
         self._test_stimulus = -1  # the test stimulus on the screen, -1 for a training crop
@@ -215,6 +223,7 @@ class BinocularHeadEnv(gym.Env):
         the four turns in a random order, again after every four episodes of one crop)."""
         self._test_stimulus = -1
         if not self._turns_left:
+            self._crop_state = rng.bit_generator.state
             crop, self._crop_name = self.stimuli.random_crop(rng)
             self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
             self.textures_loaded += 1
@@ -224,6 +233,23 @@ class BinocularHeadEnv(gym.Env):
             self._turns_left = [int(t) for perm in reversed(perms) for t in perm][-n:]
         self.quarter_turns = int(self._turns_left.pop())
         self.stimulus_name = f"{self._crop_name}@{90 * self.quarter_turns}deg"
+
+    def stream_state(self) -> dict[str, Any]:
+        """Between training episodes: everything the next ones draw from (the random state, the
+        crop on the screen and its turns to come), JSON-able, for `restore_stream`."""
+        return {"rng": self.np_random.bit_generator.state, "turns_left": list(self._turns_left),
+                "crop_state": self._crop_state, "textures_loaded": self.textures_loaded}
+
+    def restore_stream(self, state: dict[str, Any]) -> None:
+        """Go on with the training episodes `state` was taken before: the same draws, and the
+        same crop on the screen (drawn again from the state it was drawn from)."""
+        self.np_random = generator(state["rng"])
+        self._turns_left = [int(t) for t in state["turns_left"]]
+        self._crop_state = state["crop_state"]
+        if self._turns_left:
+            crop, self._crop_name = self.stimuli.random_crop(generator(self._crop_state))
+            self.scene.set_texture(make_texture(crop, self.scene.footprint_px, self.config.texture_size))
+        self.textures_loaded = int(state["textures_loaded"])
 
     def _set_stimulus(self, k: int) -> None:
         self._turns_left = []  # the screen shows a test texture now: the next training episode loads anew

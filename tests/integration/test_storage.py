@@ -153,3 +153,35 @@ def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(t
     out = output.wait(timeout=120)
     assert proc.returncode == 1 and "error: the last copy to --storage failed" in out, out
     assert (store / "metrics.jsonl").read_text() == "theirs\n"  # not overwritten
+
+
+def test_a_file_uri_storage_is_written_like_a_local_one(tmp_path):
+    """file:// is the local filesystem: each upload goes to a temporary name and is moved, so
+    one interrupted mid-copy leaves the previous good copy in place."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"good")
+    storage = RunStorage(f"file://{tmp_path / 'store'}")
+    assert storage.local == tmp_path / "store"
+    storage.upload(run / "checkpoint.pt")
+
+    class Failing:  # a source that breaks after its first chunk
+        name = "checkpoint.pt"
+
+        def open(self, mode):
+            import io
+
+            class Reader(io.BytesIO):
+                def read(self, n=-1):
+                    if self.tell():
+                        raise OSError("the disk went away")
+                    return super().read(2)
+
+            return Reader(b"new bytes")
+
+    with pytest.raises(OSError, match="went away"):
+        storage.upload(Failing())
+    assert (tmp_path / "store" / "checkpoint.pt").read_bytes() == b"good"
+    storage.download("checkpoint.pt", tmp_path / "back" / "checkpoint.pt")
+    assert (tmp_path / "back" / "checkpoint.pt").read_bytes() == b"good"
+    assert not list((tmp_path / "back").glob(".*.part"))

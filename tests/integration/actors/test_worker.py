@@ -31,10 +31,10 @@ def test_a_worker_plays_pushes_and_follows_the_servers_versions(local_ray, tmp_p
         assert status.workers[0].state == "stopped"  # its last reply said stop: not lost when silent
         # the server mirrors its buffer (what a restarted worker gets back)
         mirror = ray.get(server.register.remote(0, "node", 1))["mirror"]
-        own, n = worker.buffer.contents(), len(mirror["actions"])
+        own, n = worker.buffer.state(), len(mirror["actions"])
         # 4 episodes applied; a fifth may have been played while the fourth push was in flight
         assert len(own["actions"]) in (40, 50) and n in (40, 50)
-        assert all(np.array_equal(mirror[k], own[k][:n]) for k in own)
+        assert all(np.array_equal(mirror[k], own[k][:n]) for k in ("magno", "actions", "rewards"))
         # it holds the weights it fetched last (before its last push was applied, or after)
         held = worker.weights.tag.version
         tag, ref = ray.get(server.latest.remote())

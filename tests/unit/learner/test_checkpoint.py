@@ -98,3 +98,31 @@ def test_the_averaged_weights_round_trip_and_are_checked(tmp_path, ckpt):
     torch.save(payload, path)
     with pytest.raises(CheckpointError, match="averaged weights"):
         checkpoint.load(path)
+
+
+def test_the_replay_buffers_and_streams_round_trip_and_are_checked(tmp_path, ckpt):
+    from aec_dist.learner.replay import ReplayBuffer
+
+    rng = np.random.default_rng(1)
+    buffer = ReplayBuffer(20)
+    for _ in range(3):  # 30 transitions into 20 slots: wrapped, the next slot is 10
+        buffer.add(rng.integers(0, 256, (10, 2, 12, 32, 32), dtype=np.uint8), rng.integers(0, 9, (10, 3)),
+                   rng.standard_normal((10, 3)).astype(np.float32))
+    streams = {"rng": np.random.default_rng(7).bit_generator.state, "seeded": True}
+    path = checkpoint.save(Checkpoint(**{**ckpt.__dict__, "replay": {3: buffer.state()}, "streams": streams}),
+                           tmp_path / "checkpoint.pt")
+    back = checkpoint.load(path)
+    assert back.streams == streams and sorted(back.replay) == [3]
+    restored = ReplayBuffer(20)
+    restored.load_state(back.replay[3])
+    expected, got = buffer.sample(np.random.default_rng(2), 16), restored.sample(np.random.default_rng(2), 16)
+    for key, value in expected.items():  # the same slots: the same batches
+        np.testing.assert_array_equal(got[key], value)
+    assert restored._next == 10 and len(restored) == 20
+    payload = torch.load(path, weights_only=True)
+    payload["replay"]["3"]["magno"][0, 0, 0, 0, 0] += 1
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="replay buffers"):
+        checkpoint.load(path)
+    with pytest.raises(ValueError, match="does not fit"):
+        ReplayBuffer(10).load_state(buffer.state())

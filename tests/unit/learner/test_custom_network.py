@@ -79,7 +79,7 @@ def test_a_deeper_network_acts_and_learns_on_real_episodes(env, one_thread):
         episode = play_episode(env, agent, rng, epsilon=0.05, reward_kind="new", reward_scale=600.0)
         buffer.add(episode.magno, episode.actions, episode.rewards)
         assert np.isfinite(episode.rewards).all() and episode.losses["magno"] > 0
-    states = buffer.contents()["magno"]
+    states = buffer.state()["magno"]
     before = agent.look(states).loss
     flat = net.get_flat()
     adam = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4)

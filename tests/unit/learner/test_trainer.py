@@ -56,3 +56,67 @@ def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tmp_pat
     assert all("errors/test_raw_pan_ci_hi" in r for r in periodic) and "errors/large_test_raw_tilt" in large[0]
     assert ckpt.averaged is not None and not np.array_equal(ckpt.averaged, ckpt.weights)
     assert trainer.last_test["weights"] == "averaged" and trainer.last_test["large"]
+
+
+def test_a_run_checkpointed_and_restored_is_the_run_bit_for_bit(tmp_path):
+    """N episodes straight, and N/2, a checkpoint written and read back, a new trainer
+    restored from it, N/2 more: the same weights, Adam state, averaged weights, replay buffer
+    and logged losses, bit for bit. The split falls inside a crop's four episodes (its texture
+    is drawn again from the stream's state) and after the buffer has wrapped."""
+    from aec_dist.learner import checkpoint
+
+    config = Config(seed=5, **{**TINY, "buffer_size": 30, "eval_every": 0})  # wraps after 3 episodes
+    n = 10
+    straight, log_a = Trainer(config), []
+    try:
+        for _ in range(n):
+            log_a.append(straight.train_episode())
+        expected = straight.checkpoint()
+    finally:
+        straight.close()
+    first, log_b = Trainer(config), []
+    try:
+        for _ in range(n // 2 + 1):  # 6: the second of a crop's four episodes is next
+            log_b.append(first.train_episode())
+        checkpoint.save(first.checkpoint(), tmp_path / "half.pt")
+    finally:
+        first.close()
+    second = Trainer(config)
+    try:
+        second.restore(checkpoint.load(tmp_path / "half.pt"))
+        for _ in range(n - len(log_b)):
+            log_b.append(second.train_episode())
+        got = second.checkpoint()
+    finally:
+        second.close()
+    np.testing.assert_array_equal(got.weights, expected.weights)
+    np.testing.assert_array_equal(got.averaged, expected.averaged)
+    assert got.adam["step"] == expected.adam["step"] == n and got.version == n
+    for key in ("exp_avg", "exp_avg_sq"):
+        np.testing.assert_array_equal(got.adam[key].numpy(), expected.adam[key].numpy())
+    for key, value in expected.replay[0].items():
+        np.testing.assert_array_equal(got.replay[0][key], value)
+    assert got.streams == expected.streams
+    for a, b in zip(log_a, log_b):
+        assert {k: v for k, v in a.items() if k.startswith(("losses/", "errors/", "rewards/", "episode/"))} == {
+            k: v for k, v in b.items() if k.startswith(("losses/", "errors/", "rewards/", "episode/"))}
+
+
+def test_a_restored_checkpoint_without_streams_draws_new_episodes(tmp_path):
+    """A distributed run's checkpoint holds no trainer streams: the continuation's stream is
+    keyed on the episode count, so its crops are not the run's first ones again."""
+    config = Config(seed=5, **{**TINY, "eval_every": 0})
+    a = Trainer(config)
+    try:
+        firsts = [a.train_episode()["episode/crop"] for _ in range(4)]
+        ckpt = a.checkpoint()
+    finally:
+        a.close()
+    ckpt.streams = {}
+    b = Trainer(config)
+    try:
+        b.restore(ckpt)
+        again = [b.train_episode()["episode/crop"] for _ in range(4)]
+    finally:
+        b.close()
+    assert again != firsts
