@@ -65,7 +65,7 @@ class Config:
 
     # --- simulator (SPEC §2-§4) ---
     stimuli: str = ""
-    """Folder of images shown on the screen; empty uses the photos bundled with scikit-image."""
+    """Images on the screen: a folder, builtin ("": 5 photos), skimage (12), procedural (1/f textures), or a mixture a+b:2."""
     screen_distance_min: float = 0.5
     """Nearest screen distance in metres."""
     screen_distance_max: float = 5.0

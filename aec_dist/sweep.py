@@ -1,7 +1,7 @@
 """A grid of training runs on Ray Tune: seeds x rewards x any config field.
 
     python -m aec_dist.sweep --sweep-dir DIR [--seeds 1-5] [--reward new old]
-                             [--grid FIELD=V1,V2 ...] [--cross-stimuli DIR] [--max-concurrent K]
+                             [--grid FIELD=V1,V2 ...] [--cross-stimuli SET[,SET]] [--max-concurrent K]
                              [--protocol-stimuli N] [any launch flag: --episodes, --stimuli, --workers ...]
     python -m aec_dist.sweep --resume DIR
 
@@ -11,8 +11,8 @@ trains, `aec_dist.status --address $(cat DIR/trials/<name>/grpc_address)` work o
 Its CPUs are a Ray Tune placement group (one bundle per worker, and the learner's in
 learner mode), so as many trials train at once as the cluster holds. After training each
 trial runs the whole SPEC §9 protocol on its weights (the paper's claims as numbers) and,
-with --cross-stimuli, the test error on the other stimulus set (trained on the built-in
-photos: that folder; trained on a folder: the built-in photos). A sweep stopped with
+with --cross-stimuli, the large test on other stimulus sets (a folder, a source, the
+built-in photos), each in trial.json's cross_tests. A sweep stopped with
 Ctrl-C (or SIGTERM) stops its running trials as a launch does: each writes its checkpoint
 at the episode it stopped (a second Ctrl-C stops at once, losing the episodes since each
 trial's last periodic checkpoint). It continues with --resume: finished trials are kept,
@@ -43,7 +43,7 @@ from aec_dist.run.driver import RunFailed, grpc_host, serve_status, train
 from aec_dist.run.launcher import Launcher, LaunchError, with_learner_device
 from aec_dist.run.resume import Continuation
 from aec_dist.sim.head import JOINTS
-from aec_dist.sim.stimuli import StimulusError, StimulusSet
+from aec_dist.sim.stimuli import StimulusError, StimulusSet, absolute_spec
 from aec_dist.status_service import resolve_token
 
 GRPC_ADDRESS_FILE = "grpc_address"
@@ -214,16 +214,23 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     out: dict = {"protocol_stimuli": n_stimuli}
     if n_stimuli:
         out["claims"] = claims(run_protocol(config, weights, n_stimuli))
-    if cross_stimuli:
-        other = "" if cross_stimuli == BUILTIN else cross_stimuli
-        env = BinocularHeadEnv(config.replace(stimuli=other))
+    tests = []
+    for other in cross_sets(cross_stimuli):
+        env = BinocularHeadEnv(config.replace(stimuli="" if other == BUILTIN else other))
         try:
             test = evaluation.test_error(env, Agent.from_weights(weights), n_stimuli=cfg.eval_large_stimuli,
                                          distance=cfg.eval_distance)
         finally:
             env.close()
-        out["cross_test"] = {"stimuli": other or "built-in", **slim_test(test)}
+        tests.append({"stimuli": "built-in" if other in (BUILTIN, "") else other, **slim_test(test)})
+    if tests:  # (cross_test: the first, as the records before several sets were possible have it)
+        out.update(cross_test=tests[0], cross_tests=tests)
     return out
+
+
+def cross_sets(cross_stimuli: str) -> list[str]:
+    """--cross-stimuli's sets: comma-separated --stimuli values (folders, sources, mixtures)."""
+    return [part.strip() for part in cross_stimuli.split(",") if part.strip()]
 
 
 def _progress_metrics(status: Status) -> dict:
@@ -311,9 +318,9 @@ def main(argv: list[str] | None = None) -> int:
                        help="rewards (default: new)")
     sweep.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2",
                        help="another axis over any config field (repeatable)")
-    sweep.add_argument("--cross-stimuli", default="", metavar="DIR",
-                       help=f"also test each trial on this stimulus set (generalisation to unseen images; "
-                       f"'{BUILTIN}': the photos bundled with scikit-image)")
+    sweep.add_argument("--cross-stimuli", default="", metavar="SET[,SET]",
+                       help="also test each trial on these stimulus sets (generalisation to unseen images): "
+                       "folders or --stimuli sources, comma-separated ('builtin': the default photos)")
     sweep.add_argument("--protocol-stimuli", type=int, default=20,
                        help="test stimuli of the after-training protocol (claims; default 20, the paper's; 0: none)")
     sweep.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as the cluster holds)")
@@ -396,17 +403,16 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
                          "or choose another --sweep-dir")
     if args.max_concurrent < 0 or args.protocol_stimuli < 0:
         raise SweepError("--max-concurrent and --protocol-stimuli must be >= 0")
-    if args.cross_stimuli and args.cross_stimuli != BUILTIN:
+    for other in cross_sets(args.cross_stimuli):
         try:
-            StimulusSet(args.cross_stimuli)
+            StimulusSet("" if other == BUILTIN else other)
         except StimulusError as e:
             raise SweepError(f"--cross-stimuli: {e}") from None
     base = launch.absolute_paths(config_from_args(args, parser))
     grid, seeds = parse_grid(args.grid), parse_seeds(args.seeds)
     spec = {"base": base.persistable(), "grid": {"seed": seeds, "reward": args.rewards, **grid},
             "trials": trials(seeds, args.rewards, grid),
-            "cross_stimuli": (str(Path(args.cross_stimuli).absolute()) if args.cross_stimuli not in ("", BUILTIN)
-                              else args.cross_stimuli),
+            "cross_stimuli": ",".join(absolute_spec(o) for o in cross_sets(args.cross_stimuli)),
             "protocol_stimuli": args.protocol_stimuli, "max_concurrent": args.max_concurrent}
     for t in spec["trials"]:  # bad input fails now, not in a trial hours later
         launch.check_inputs(trial_config(base, t, sweep_dir))

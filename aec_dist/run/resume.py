@@ -23,6 +23,7 @@ from typing import Any
 
 from aec_dist.config import OPERATIONAL, Config, ConfigError, parse_value
 from aec_dist.learner import checkpoint
+from aec_dist.sim.stimuli import absolute_spec
 from aec_dist.storage import CHECKPOINT, RunStorage, StorageError, check_uri, is_uri
 
 PATH_FIELDS = ("run_dir", "resume", "stimuli", "storage", "grpc_token_file", "grpc_tls_cert", "grpc_tls_key")
@@ -89,6 +90,8 @@ def flag(name: str) -> str:
 
 def absolute(name: str, value: Any) -> Any:
     """A path field's value as an absolute path (actors do not run in the launcher's folder)."""
+    if name == "stimuli":  # a source name stays one; a folder (or a mixture's) becomes absolute
+        return absolute_spec(value)
     if name in PATH_FIELDS and isinstance(value, str) and value and not is_uri(value):
         return os.path.abspath(value)
     return value

@@ -1,12 +1,19 @@
-"""Images shown on the screen: loading, random crops, the fixed test set, and the
+"""Images shown on the screen: their sources, random crops, the fixed test set, and the
 texture prefilter that keeps TinyRenderer's nearest-neighbour sampling from aliasing.
 
-Nothing is downloaded: the built-in set is the colour photos inside scikit-image's wheel.
+`--stimuli` names the source (docs/simulator.md): a folder of images; `builtin` (the
+default, also ""), 5 colour photos inside scikit-image's wheel; `skimage`, every textured
+image scikit-image ships under a permissive licence; `procedural`, 1/f textures with
+random phases, a new one per crop; or a mixture, `a+b` (equal shares) or `a:3+b:1`.
+Nothing is downloaded. Every source's test crops are fixed and apart from its training
+crops: a photo's test crops are seeded crops of it (TEST_SEED), a procedural source's
+test textures come from held-back seeds that no training draw can give.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import cv2
@@ -16,6 +23,14 @@ BUILTIN_PHOTOS = ("astronaut.png", "chelsea.png", "coffee.png", "ihc.png", "moto
 """scikit-image's colour photos with texture everywhere. Left out: hubble_deep_field and
 retina (mostly black), rocket (mostly sky: 97 % of its crops fail MIN_TEXTURE), where a
 crop carries no disparity or motion; motorcycle_right (the scene of motorcycle_left)."""
+SKIMAGE_IMAGES = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "coins.png", "grass.png",
+                  "gravel.png", "hubble_deep_field.jpg", "ihc.png", "motorcycle_left.png", "text.png")
+"""Every image in scikit-image's wheel (0.26) that is a photo or texture, is released under CC0
+or into the public domain (or, as 3 of the built-in photos, with "no known copyright
+restrictions"; motorcycle_left: the Middlebury 2014 stereo set), and whose random crops pass
+MIN_TEXTURE (>= 71 % of 150). Licences and the images left out: docs/simulator.md."""
+SOURCES = ("builtin", "skimage", "procedural")
+"""The --stimuli sources by name (anything else is a folder)."""
 MIN_TEXTURE = 5.0
 """A crop is used only if the middle of the screen, where the eyes look, is textured
 along both axes: the median over 16x16-px blocks of the central half (at the 192 px the
@@ -27,6 +42,8 @@ TEXTURE_TRIES = 30
 TEST_SEED = 20_21
 """Seed of the fixed test crops: independent of the run seed, so every run is tested alike."""
 MIN_SIDE = 64
+
+
 
 
 class StimulusError(ValueError):
@@ -55,14 +72,16 @@ def _read_image(path: Path) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-class StimulusSet:
-    """The screen's images. Every file is checked at construction, not mid-run."""
+class ImageSource:
+    """The images of a folder (every file checked at construction, not mid-run), or named
+    files of scikit-image's wheel."""
 
-    def __init__(self, folder: str = ""):
+    def __init__(self, folder: str = "", builtin: tuple[str, ...] = BUILTIN_PHOTOS):
         if folder:
             root = Path(folder)
             if not root.is_dir():
-                raise StimulusError(f"stimulus folder {folder!r} does not exist or is not a folder")
+                raise StimulusError(f"stimulus folder {folder!r} does not exist or is not a folder (or a source: "
+                                    f"{', '.join(SOURCES)}; a mixture: a+b)")
             try:
                 files = sorted(p for p in root.rglob("*")
                                if not p.is_dir() and not any(part.startswith(".") for part in p.relative_to(root).parts))
@@ -79,9 +98,9 @@ class StimulusSet:
             import skimage.data  # the photos are files inside the installed wheel
 
             root = Path(skimage.data.__file__).parent
-            self.names = [n.rsplit(".", 1)[0] for n in BUILTIN_PHOTOS]
+            self.names = [n.rsplit(".", 1)[0] for n in builtin]
             self._paths = None
-            self._arrays = [_read_image(root / n) for n in BUILTIN_PHOTOS]
+            self._arrays = [_read_image(root / n) for n in builtin]
 
     def __len__(self) -> int:
         return len(self.names)
@@ -100,6 +119,141 @@ class StimulusSet:
         """Test stimulus k: the same crop for every run (images taken in turn)."""
         index = k % len(self)
         return _textured_crop(self.image(index), np.random.default_rng([TEST_SEED, k])), self.names[index]
+
+
+PROCEDURAL_SIDE = 384
+"""Side of a procedural texture in samples: above the ~356 samples make_texture keeps of the
+screen (2 per eye pixel), so it is resampled down, never up."""
+PROCEDURAL_TRAIN, PROCEDURAL_TEST = 1, 2
+"""The first word of a procedural texture's seed: training textures [1, drawn], test ones [2, k],
+so no training draw can give a test texture."""
+
+
+class ProceduralSource:
+    """Textures with natural images' second-order statistics: a 1/f^alpha amplitude spectrum
+    (alpha in [0.8, 1.3], around natural images' ~1) with random phases, isotropic or (half of
+    them) with their energy around one orientation; a luminance field and two weaker colour-
+    opponent ones. Unlimited variety and nothing to ship."""
+
+    names = ["procedural"]
+
+    def __len__(self) -> int:
+        return 1
+
+    def random_crop(self, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+        best, best_energy, seed = None, -1.0, 0
+        for _ in range(TEXTURE_TRIES):  # (1/f textures pass at once: the loop guards the odd blank one)
+            seed = int(rng.integers(2**62))
+            texture = procedural_texture(np.random.default_rng([PROCEDURAL_TRAIN, seed]))
+            energy = texture_energy(texture)
+            if energy >= MIN_TEXTURE:
+                return texture, f"1/f#{seed:x}"
+            if energy > best_energy:
+                best, best_energy = texture, energy
+        return best, f"1/f#{seed:x}"
+
+    def test_crop(self, k: int) -> tuple[np.ndarray, str]:
+        for attempt in range(TEXTURE_TRIES):
+            texture = procedural_texture(np.random.default_rng([PROCEDURAL_TEST, k, attempt]))
+            if texture_energy(texture) >= MIN_TEXTURE:
+                break
+        return texture, f"1/f-test{k}"
+
+
+def procedural_texture(rng: np.random.Generator, side: int = PROCEDURAL_SIDE) -> np.ndarray:
+    """One (side, side, 3) uint8 texture (ProceduralSource) from rng's draws."""
+    fy, fx = np.fft.fftfreq(side)[:, None], np.fft.rfftfreq(side)[None, :]
+    f = np.hypot(fx, fy)
+    f[0, 0] = 1.0
+    amplitude = f ** -rng.uniform(0.8, 1.3)
+    if rng.random() < 0.5:  # oriented: energy around one orientation, some everywhere
+        theta = np.arctan2(fy, fx)
+        d = np.angle(np.exp(2j * (theta - rng.uniform(0, math.pi)))) / 2  # orientation difference, mod pi
+        amplitude = amplitude * (0.15 + np.exp(-0.5 * (d / rng.uniform(0.15, 0.5)) ** 2))
+    amplitude[0, 0] = 0.0
+    fields = []
+    for _ in range(3):
+        phase = np.exp(2j * math.pi * rng.random(amplitude.shape))
+        field = np.fft.irfft2(amplitude * phase, s=(side, side))
+        fields.append(field / field.std())
+    lum, red_green, blue_yellow = fields
+    chroma = rng.uniform(0.1, 0.4)  # natural images' colour contrast is a fraction of their luminance's
+    rgb = np.stack([lum + chroma * (red_green + 0.5 * blue_yellow), lum - chroma * red_green,
+                    lum - chroma * blue_yellow], axis=-1)
+    contrast = rng.uniform(0.5, 1.0)  # +-2.5 sd spans this share of 0..255
+    image = 127.5 + rgb * (127.5 * contrast / 2.5)
+    return np.clip(image + rng.uniform(-20, 20), 0, 255).round().astype(np.uint8)
+
+
+class StimulusSet:
+    """The screen's images: one source, or a mixture of sources (see the module doc). A
+    mixture draws each training crop's source by the shares (with the crop's own stream) and
+    takes test stimulus k from source k mod n, so its test set holds every source's."""
+
+    def __init__(self, spec: str = ""):
+        self.spec = spec
+        self.sources, shares = [], []
+        for part in _parts(spec):
+            name, weight = part
+            self.sources.append(_source(name))
+            shares.append(weight)
+        self.shares = np.array(shares) / sum(shares)
+        self.names = [n for source in self.sources for n in source.names]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def image(self, index: int) -> np.ndarray:
+        """The index-th image of a set of images (one image source)."""
+        return self.sources[0].image(index)
+
+    def random_crop(self, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+        if len(self.sources) == 1:  # (one source draws as it always has)
+            return self.sources[0].random_crop(rng)
+        return self.sources[int(rng.choice(len(self.sources), p=self.shares))].random_crop(rng)
+
+    def test_crop(self, k: int) -> tuple[np.ndarray, str]:
+        n = len(self.sources)
+        return self.sources[k % n].test_crop(k // n)
+
+
+def _parts(spec: str) -> list[tuple[str, float]]:
+    """--stimuli as (source or folder, share) pairs: "" and a folder are one source."""
+    if not spec or Path(spec).is_dir() or "+" not in spec and ":" not in spec:
+        return [(spec, 1.0)]
+    parts = []
+    for item in spec.split("+"):
+        name, sep, weight = item.rpartition(":") if ":" in item and not Path(item).is_dir() else (item, "", "")
+        try:
+            share = float(weight) if sep else 1.0
+        except ValueError:
+            share = -1.0
+        if not name or not share > 0:
+            raise StimulusError(f"--stimuli {spec!r}: a mixture is SOURCE[:SHARE]+SOURCE[:SHARE], the shares > 0 "
+                                f"(SOURCE: {', '.join(SOURCES)} or a folder), got {item!r}")
+        parts.append((name, share))
+    return parts
+
+
+def _source(name: str):
+    if name in ("", "builtin"):
+        return ImageSource()
+    if name == "skimage":
+        return ImageSource(builtin=SKIMAGE_IMAGES)
+    if name == "procedural":
+        return ProceduralSource()
+    return ImageSource(name)
+
+
+def absolute_spec(spec: str) -> str:
+    """--stimuli with its folders as absolute paths (actors do not run in the launcher's folder)."""
+    parts = _parts(spec) if spec else []
+    if not parts:
+        return spec
+    out = [(name if name in SOURCES or not name else str(Path(name).absolute()), share) for name, share in parts]
+    if len(out) == 1 and ("+" not in spec and ":" not in spec or Path(spec).is_dir()):
+        return out[0][0]
+    return "+".join(f"{name}:{share:g}" if share != 1.0 else name for name, share in out)
 
 
 @functools.lru_cache(maxsize=64)

@@ -99,3 +99,66 @@ def test_crops_are_textured_along_both_axes(stimuli):
     from aec_dist.sim.stimuli import _textured_crop
 
     assert _textured_crop(flat, rng).shape[2] == 3
+
+
+def test_the_skimage_source_is_every_permissive_textured_image_of_the_wheel():
+    from aec_dist.sim.stimuli import SKIMAGE_IMAGES
+
+    s = StimulusSet("skimage")
+    assert len(s) == len(SKIMAGE_IMAGES) == 12 and {"grass", "gravel", "brick", "camera", "coffee"} <= set(s.names)
+    for i in range(len(s)):
+        assert s.image(i).dtype == np.uint8 and s.image(i).shape[2] == 3
+
+
+def test_procedural_textures_have_a_1_over_f_spectrum_and_a_test_set_of_their_own():
+    from aec_dist.sim.stimuli import MIN_TEXTURE, texture_energy
+
+    s, rng = StimulusSet("procedural"), np.random.default_rng(0)
+    train = [s.random_crop(rng) for _ in range(8)]
+    assert len({name for _, name in train}) == 8 and all(name.startswith("1/f#") for _, name in train)
+    assert all(texture_energy(t) >= MIN_TEXTURE for t, _ in train)
+    tests = [StimulusSet("procedural").test_crop(k) for k in range(4)]
+    for k, (texture, name) in enumerate(tests):  # fixed: the same for every run
+        np.testing.assert_array_equal(texture, s.test_crop(k)[0])
+        assert name == f"1/f-test{k}"
+        assert not any(np.array_equal(texture, t) for t, _ in train)
+    # the radially averaged amplitude falls as 1/f^alpha, alpha in [0.8, 1.3] (natural images: ~1)
+    for texture, _ in train:
+        grey = texture.mean(axis=2) - texture.mean()
+        amplitude = np.abs(np.fft.fft2(grey))
+        f = np.hypot(*np.meshgrid(np.fft.fftfreq(grey.shape[0]), np.fft.fftfreq(grey.shape[1]), indexing="ij"))
+        bands = np.geomspace(0.01, 0.3, 9)
+        means = [amplitude[(f >= lo) & (f < hi)].mean() for lo, hi in zip(bands, bands[1:])]
+        slope = np.polyfit(np.log(np.sqrt(bands[1:] * bands[:-1])), np.log(means), 1)[0]
+        assert -1.5 < slope < -0.6, slope
+
+
+def test_a_mixture_draws_from_every_source_and_tests_on_each_in_turn():
+    s, rng = StimulusSet("procedural:1+builtin:3"), np.random.default_rng(1)
+    np.testing.assert_allclose(s.shares, [0.25, 0.75])
+    names = [s.random_crop(rng)[1] for _ in range(200)]
+    procedural = sum(n.startswith("1/f#") for n in names) / len(names)
+    assert 0.15 < procedural < 0.35  # ~ its share
+    assert [s.test_crop(k)[1] for k in range(4)] == ["1/f-test0", "astronaut", "1/f-test1", "chelsea"]
+    one = StimulusSet("builtin")  # a single source draws as the default always has
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    np.testing.assert_array_equal(one.random_crop(a)[0], StimulusSet().random_crop(b)[0])
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("procedural:0+builtin", "the shares > 0"), ("procedural:x+builtin", "SOURCE[:SHARE]"),
+    ("procedural+nowhere", "'nowhere' does not exist"), ("+builtin", "SOURCE[:SHARE]"),
+])
+def test_a_bad_mixture_is_a_clear_error(spec, message):
+    with pytest.raises(StimulusError, match=message.replace("[", r"\[")):
+        StimulusSet(spec)
+
+
+def test_stimulus_folders_become_absolute_and_sources_stay_names(tmp_path, monkeypatch):
+    from aec_dist.sim.stimuli import absolute_spec
+
+    (tmp_path / "images").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert absolute_spec("") == "" and absolute_spec("procedural") == "procedural"
+    assert absolute_spec("images") == str(tmp_path / "images")
+    assert absolute_spec("procedural:2+images") == f"procedural:2+{tmp_path / 'images'}"
