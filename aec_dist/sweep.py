@@ -148,7 +148,9 @@ def run_trial(params: dict) -> None:
     lock = launch.RunDirLock(cfg.run_dir)
     try:
         result = _train(cfg, ray.util.get_current_placement_group(), continuation)
-        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"]), machine=machine())
+        # (a sweep made before --cross-test-stimuli, restored with its stored space, tests as many as its large test)
+        cross_n = params.get("cross_test_stimuli", cfg.eval_large_stimuli)
+        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"], cross_n), machine=machine())
         done_file.write_text(json.dumps(result) + "\n")
     finally:
         lock.release()
@@ -199,7 +201,7 @@ def slim_test(test: dict) -> dict:
     return out
 
 
-def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
+def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli: int) -> dict:
     """The paper's claims on the trial's final weights (the tested policy's: averaged with
     --ema-decay; n_stimuli 0: none), and the large test on another stimulus set
     (generalisation) if one is given; on the nominal head, as aec_dist.evaluate."""
@@ -218,7 +220,7 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str) -> dict:
     for other in cross_sets(cross_stimuli):
         env = BinocularHeadEnv(config.replace(stimuli="" if other == BUILTIN else other))
         try:
-            test = evaluation.test_error(env, Agent.from_weights(weights), n_stimuli=cfg.eval_large_stimuli,
+            test = evaluation.test_error(env, Agent.from_weights(weights), n_stimuli=cross_test_stimuli,
                                          distance=cfg.eval_distance)
         finally:
             env.close()
@@ -297,7 +299,8 @@ def tuner(sweep_dir: Path, spec: dict, restore: bool):
     # the trial's name is the one varied parameter (Tune's table shows it); its config is looked up
     space = {"trial": tune.grid_search([t["name"] for t in spec["trials"]]),
              "configs": {t["name"]: trial_config(base, t, sweep_dir).persistable() for t in spec["trials"]},
-             "protocol_stimuli": spec["protocol_stimuli"], "cross_stimuli": spec["cross_stimuli"]}
+             "protocol_stimuli": spec["protocol_stimuli"], "cross_stimuli": spec["cross_stimuli"],
+             "cross_test_stimuli": spec.get("cross_test_stimuli", base.eval_large_stimuli)}
     if restore:
         return tune.Tuner.restore(str(sweep_dir / "tune"), trainable, resume_unfinished=True, resume_errored=True,
                                   param_space=space)
@@ -321,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     sweep.add_argument("--cross-stimuli", default="", metavar="SET[,SET]",
                        help="also test each trial on these stimulus sets (generalisation to unseen images): "
                        "folders or --stimuli sources, comma-separated ('builtin': the default photos)")
+    sweep.add_argument("--cross-test-stimuli", type=int, default=20,
+                       help="stimuli of each --cross-stimuli test (default 20: the periodic test's size; its sd "
+                       "is ~0.1-0.2, docs/evaluation.md)")
     sweep.add_argument("--protocol-stimuli", type=int, default=20,
                        help="test stimuli of the after-training protocol (claims; default 20, the paper's; 0: none)")
     sweep.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as the cluster holds)")
@@ -401,8 +407,8 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
     if (sweep_dir / SWEEP_FILE).is_file():
         raise SweepError(f"{args.sweep_dir} holds a sweep already: continue it with --resume {args.sweep_dir}, "
                          "or choose another --sweep-dir")
-    if args.max_concurrent < 0 or args.protocol_stimuli < 0:
-        raise SweepError("--max-concurrent and --protocol-stimuli must be >= 0")
+    if args.max_concurrent < 0 or args.protocol_stimuli < 0 or args.cross_test_stimuli < 1:
+        raise SweepError("--max-concurrent and --protocol-stimuli must be >= 0, --cross-test-stimuli >= 1")
     for other in cross_sets(args.cross_stimuli):
         try:
             StimulusSet("" if other == BUILTIN else other)
@@ -413,7 +419,8 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
     spec = {"base": base.persistable(), "grid": {"seed": seeds, "reward": args.rewards, **grid},
             "trials": trials(seeds, args.rewards, grid),
             "cross_stimuli": ",".join(absolute_spec(o) for o in cross_sets(args.cross_stimuli)),
-            "protocol_stimuli": args.protocol_stimuli, "max_concurrent": args.max_concurrent}
+            "cross_test_stimuli": args.cross_test_stimuli, "protocol_stimuli": args.protocol_stimuli,
+            "max_concurrent": args.max_concurrent}
     for t in spec["trials"]:  # bad input fails now, not in a trial hours later
         launch.check_inputs(trial_config(base, t, sweep_dir))
     sweep_dir.mkdir(parents=True, exist_ok=True)

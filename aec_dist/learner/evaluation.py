@@ -73,6 +73,26 @@ def _runs(env, agent, starts, n_stimuli, distance, iterations, progress: Progres
     return out
 
 
+def test_runs(env: BinocularHeadEnv, agent: Agent, stimuli: range, *, distance: float = 2.0, iterations: int = 10,
+              starts: tuple[float, ...] = PAPER_STARTS) -> dict:
+    """The test's runs on a range of its stimuli (runs[joint][start][stimulus] = trajectory):
+    a part of a test split over processes (each run is deterministic, so the parts joined
+    with join_runs are the whole test's runs, to the bit)."""
+    return _runs(env, agent, starts, len(stimuli), distance, iterations, None, first_stimulus=stimuli.start)
+
+
+def join_runs(parts: list[dict]) -> dict:
+    """Parts of test_runs on consecutive stimulus ranges, in order, as one test's runs."""
+    return {j: [[t for part in parts for t in part[j][i]] for i in range(len(parts[0][j]))] for j in JOINTS}
+
+
+def split_stimuli(n_stimuli: int, parts: int) -> list[range]:
+    """Stimuli 0..n-1 in `parts` consecutive ranges of (nearly) equal size (none empty)."""
+    parts = max(1, min(parts, n_stimuli))
+    edges = [round(i * n_stimuli / parts) for i in range(parts + 1)]
+    return [range(a, b) for a, b in zip(edges, edges[1:])]
+
+
 def bootstrap_interval(per_stimulus: np.ndarray, confidence: float = CONFIDENCE,
                        resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float, float]:
     """The percentile bootstrap interval of the mean over stimuli (stimuli resampled with
@@ -116,6 +136,13 @@ def test_error(env: BinocularHeadEnv, agent: Agent, *, n_stimuli: int = 20, dist
     same test on the first `first` stimuli, from the same runs: a large test gives the
     periodic one's value without running it again (every run is deterministic)."""
     runs = _runs(env, agent, starts, n_stimuli, distance, iterations, progress)
+    return result_of_runs(runs, starts=starts, distance=distance, iterations=iterations, first=first)
+
+
+def result_of_runs(runs: dict, *, starts: tuple[float, ...] = PAPER_STARTS, distance: float = 2.0,
+                   iterations: int = 10, first: int = 0) -> dict:
+    """test_error's result from the runs (test_runs, join_runs)."""
+    n_stimuli = len(runs[JOINTS[0]][0])
     result = _result(runs, starts, n_stimuli, distance, iterations)
     if first:
         k = min(first, n_stimuli)

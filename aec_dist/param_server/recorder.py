@@ -106,7 +106,7 @@ class Recorder:
         values.update({"eval/version": result["version"], "eval/episode": result["episode"],
                        "perf/eval_s": result.get("seconds", 0.0), "perf/eval_cpu_s": result.get("cpu_seconds", 0.0),
                        "eval/perturbation": result.get("perturbation", -1),
-                       "eval/large": int(large), "eval/stimuli": result["n_stimuli"],
+                       "eval/large": int(large), "eval/stimuli": result["n_stimuli"], "eval/parts": result.get("parts", 1),
                        "eval/weights": result.get("weights", "raw")})
         runs = {"weights": result.get("weights", "raw"), "large": large, "starts": result["starts"],
                 "final": result["final"], **({"raw_final": result["raw"]["final"]} if "raw" in result else {})}

@@ -33,12 +33,25 @@ def final_eval_timeout(config: Config) -> float:
     return 600.0 + 30.0 * config.eval_large_stimuli * weight_sets
 
 
+def final_parts(config: Config, node_cpus: float) -> int:
+    """Processes the final large test is split over: the CPUs the run's workers hold (idle once
+    training is over), at most the CPUs of the evaluators' node, at most MAX_FINAL_PARTS."""
+    return max(1, min(MAX_FINAL_PARTS, int(node_cpus), int(config.workers * config.cpus_per_worker + 1e-9)))
+
+
+MAX_FINAL_PARTS = 8
+
+
 class Evaluations:
-    def __init__(self, config: Config, server_name: str, run_id: str, node_id: str, status: Status):
+    def __init__(self, config: Config, server_name: str, run_id: str, node_id: str, status: Status,
+                 node_cpus: float = 1.0):
         from aec_dist.actors import evaluator
 
         self.config = config
         self.actors = {kind: evaluator.create(config, server_name, run_id, node_id, kind) for kind in KINDS}
+        self._helper_args = (server_name, run_id, node_id)
+        self.parts = final_parts(config, node_cpus)
+        """The final large test's processes: the large evaluator, the periodic one, and more helpers if need be."""
         self.schedules = {"periodic": EvalSchedule(config.eval_every, status.episodes,
                                                    last_tested(config, status, status.latest_test)),
                           "large": EvalSchedule(config.eval_large_every, status.episodes,
@@ -69,7 +82,12 @@ class Evaluations:
             ray.wait(pending, num_returns=len(pending), timeout=timeout if evaluate else wait_s)
         if not evaluate:
             return None
-        return ray.get(self.actors["large"].evaluate_final.remote(), timeout=timeout)
+        from aec_dist.actors import evaluator
+
+        for k in range(len(self.actors), self.parts):  # the helpers beyond the two evaluators, started now
+            self.actors[f"part-{k}"] = evaluator.create(self.config, *self._helper_args, kind=f"part-{k}")
+        helpers = [actor for kind, actor in self.actors.items() if kind != "large"][: self.parts - 1]
+        return ray.get(self.actors["large"].evaluate_final.remote(helpers), timeout=timeout)
 
     def shutdown(self) -> None:
         import ray

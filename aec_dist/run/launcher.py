@@ -141,7 +141,7 @@ class Launcher:
         except PlacementError as e:
             raise LaunchError(str(e)) from None
         self._seen(status)
-        self.evaluations = Evaluations(cfg, name, self.run_id, node, status)
+        self.evaluations = Evaluations(cfg, name, self.run_id, node, status, node_cpus=node_resource(node, "CPU"))
         self.pool.start()
 
     def _seen(self, status: Status) -> None:

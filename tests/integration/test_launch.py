@@ -17,13 +17,13 @@ from tests.ray_helpers import launch, tiny
 
 
 def test_embedded_run_to_completion(tmp_path):
-    flags = [f for f in tiny() if f != "--no-tensorboard"]
+    flags = [f for f in tiny() if f != "--no-tensorboard"] + ["--eval-large-stimuli", "2"]
     out = launch(["--workers", "2", "--episodes", "24", "--eval-every", "12", "--run-dir", "run", *flags],
                  cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "started an embedded local Ray" in out.stdout
-    # the final test is the large one, with its interval (one stimulus x the paper's 16 starts here)
-    assert re.search(r"^final test error \(large test: 1 stimuli x 16 starts, averaged weights; 90 % interval\): pan "
+    # the final test is the large one, with its interval (two stimuli x the paper's 16 starts here)
+    assert re.search(r"^final test error \(large test: 2 stimuli x 16 starts, averaged weights; 90 % interval\): pan "
                      r"\d+\.\d+ \[\d+\.\d\d, \d+\.\d\d\]", out.stdout, re.M), out.stdout
     # quiet: nothing from gRPC's C core, no deprecation warnings; progress with elapsed time and ETA
     combined = out.stdout + out.stderr
@@ -45,6 +45,18 @@ def test_embedded_run_to_completion(tmp_path):
     assert len(tests) == 2 and tests[0]["step"] >= 12 and tests[-1]["eval/version"] == 24  # periodic + final
     large = [r for r in records if "errors/large_test_vergence" in r]
     assert [r["step"] for r in large] == [24] and large[0]["eval/large"] == 1  # the final large test
+    # split over the two evaluators (the run's 2 workers' CPUs are idle then), the same as one process's test
+    from aec_dist.learner.agent import Agent
+    from aec_dist.learner.evaluation import test_error
+    from aec_dist.sim.env import BinocularHeadEnv
+
+    assert large[0]["eval/parts"] == 2
+    env = BinocularHeadEnv(ckpt.config)
+    try:
+        serial = test_error(env, Agent.from_weights(ckpt.averaged), n_stimuli=2, distance=ckpt.config.eval_distance)
+    finally:
+        env.close()
+    assert all(large[0][f"errors/large_test_{j}"] == serial[j] for j in ("pan", "tilt", "vergence"))
     # each test's cost is logged; the final periodic test is read off the large one's runs: no cost of its own
     assert tests[0]["perf/eval_cpu_s"] > 0 and large[0]["perf/eval_cpu_s"] > 0 and tests[-1]["perf/eval_cpu_s"] == 0
     assert all(0 <= r["errors/test_pan_ci_lo"] <= r["errors/test_pan"] <= r["errors/test_pan_ci_hi"] for r in tests)

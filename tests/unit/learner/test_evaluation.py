@@ -152,3 +152,15 @@ def test_lockstep_evaluation_equals_one_episode_at_a_time(env, seed):
     sequential = sequential_test_error(env, agent, n_stimuli=2)
     for joint, value in sequential.items():
         assert batched[joint] == pytest.approx(value, abs=1e-6)
+
+
+def test_a_test_split_into_parts_is_the_whole_test_to_the_bit(env):
+    """The final large test runs in parts on several evaluators: the parts' runs, joined,
+    give the same result as the test in one process (every run is deterministic)."""
+    agent = Agent(init_weights(3)[0])
+    whole = evaluation.test_error(env, agent, n_stimuli=3, starts=evaluation.SPEC_STARTS, first=2)
+    parts = evaluation.split_stimuli(3, 2)
+    assert parts == [range(0, 2), range(2, 3)] and evaluation.split_stimuli(5, 9) == [range(i, i + 1) for i in range(5)]
+    runs = evaluation.join_runs([evaluation.test_runs(env, agent, r, starts=evaluation.SPEC_STARTS) for r in parts])
+    joined = evaluation.result_of_runs(runs, starts=evaluation.SPEC_STARTS, first=2)
+    assert joined == whole
