@@ -175,7 +175,7 @@ class Config:
     grpc_token_file: str = ""
     """File holding the bearer token for control RPCs (else AEC_GRPC_TOKEN, else --grpc-token, else generated)."""
     grpc_read_token: bool = False
-    """Require the token for reads too (GetStatus, WatchStatus, GetHistory); open reads hide paths, URIs, addresses."""
+    """Require the token for reads too (on by default for a non-loopback --grpc-address); open reads hide paths, URIs."""
     grpc_tls_cert: str = ""
     """PEM certificate chain: serve gRPC over TLS (with grpc_tls_key); clients: python -m aec_dist.status --tls-ca."""
     grpc_tls_key: str = ""

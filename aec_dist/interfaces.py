@@ -270,7 +270,12 @@ class Status:
     """episodes, updates_applied, dropped_<reason>, restarts: as checkpoints keep them."""
     shards: list[dict[str, Any]] = field(default_factory=list)
     """With --shards: each shard's span, version and pid."""
+    view_error: str = ""
+    """The last failure of a view of the log (TensorBoard, Ray metrics, tests.jsonl, a log sync):
+    the run goes on, the log itself is whole."""
     restored_from: str = ""
+    restored_version: int = 0
+    """The version this server incarnation started from (its checkpoint's; 0 without one)."""
     log_gap: int = 0
     """Episodes a restored checkpoint holds that its log lost."""
     started: float = 0.0

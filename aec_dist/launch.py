@@ -45,11 +45,11 @@ from aec_dist.run.driver import (
     token_path,
     train,
 )
-from aec_dist.run.launcher import Launcher, LaunchError, with_learner_device  # noqa: F401 - the CLI's names
+from aec_dist.run.launcher import Launcher, LaunchError, check_capacity, with_learner_device  # noqa: F401 - the CLI's names
 from aec_dist.run.resume import PATH_FIELDS, Continuation, absolute
 from aec_dist.sim.perturb import PerturbationError, Schedule
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
-from aec_dist.status_service import GrpcError, resolve_token
+from aec_dist.status_service import GrpcError, TokenError, choose_token, is_loopback, write_token
 from aec_dist.storage import RunStorage, StorageError, check_uri, is_uri, local_path
 
 NAMESPACE = "aec_dist"
@@ -73,6 +73,7 @@ def check_inputs(config: Config, continuation: Continuation | None = None) -> No
     check_staleness_bound(config.max_staleness, config.workers, config.mode)
     check_uri("storage", config.storage)
     check_uri("resume", config.resume)
+    check_tls(config)
     if continuation is None and (Path(config.run_dir) / checkpoint.FILE_NAME).exists():
         raise LaunchError(f"{config.run_dir} already holds a checkpoint of an earlier run: continue it with "
                           f"--resume {config.run_dir}, or choose another --run-dir")
@@ -87,6 +88,25 @@ def check_inputs(config: Config, continuation: Continuation | None = None) -> No
         if owner and not _continues(config, continuation, owner):
             raise LaunchError(f"--storage {config.storage} holds another run's copy (run {owner}): continue that run "
                               f"with --resume {config.storage}, or choose another --storage")
+
+
+def check_tls(config: Config) -> None:
+    """The TLS files, read and checked as a key pair now (gRPC would only fail to bind later,
+    saying nothing of the files): ConfigError naming the file and what is wrong with it."""
+    if not config.grpc_tls_cert:
+        return
+    import ssl
+
+    for flag, path in (("--grpc-tls-cert", config.grpc_tls_cert), ("--grpc-tls-key", config.grpc_tls_key)):
+        try:
+            Path(path).read_bytes()
+        except OSError as e:
+            raise ConfigError(f"{flag} {path}: {e.strerror}") from None
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(config.grpc_tls_cert, config.grpc_tls_key)
+    except ssl.SSLError as e:
+        raise ConfigError(f"--grpc-tls-cert {config.grpc_tls_cert} / --grpc-tls-key {config.grpc_tls_key}: not a PEM "
+                          f"certificate chain and its private key ({e.reason or e})") from None
 
 
 def _continues(config: Config, continuation: Continuation | None, owner: str) -> bool:
@@ -113,6 +133,7 @@ def connect(address: str) -> tuple[str, str]:
     options: dict[str, Any] = {"namespace": NAMESPACE, "logging_level": "WARNING"}
     if (forced := os.environ.get(NATIVE_BF16_ENV)) is not None:  # the run's every process, on every node
         options["runtime_env"] = {"env_vars": {NATIVE_BF16_ENV: forced}}
+    reachable(address)
     try:
         if address == "local":
             ctx = ray.init(address="local", **options)
@@ -134,15 +155,33 @@ def connect(address: str) -> tuple[str, str]:
     return how, getattr(ctx, "dashboard_url", "") or ""
 
 
+def reachable(address: str, timeout_s: float = 10.0) -> None:
+    """A cluster address host:port that takes no TCP connection fails now (ray.init would
+    retry for minutes): LaunchError. "", "auto", "local" and ray:// addresses are Ray's to try."""
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise LaunchError(f"cannot reach a Ray cluster at {address}: {e.strerror or e} (is `ray start --head` "
+                          "running there, and the port open?)") from None
+
+
 class RunDirLock:
     """An exclusive lock on <run dir>/.launch.lock for the life of a launch, so that a
     second launch into a directory in use stops before it touches anything there (its
     token, logs, checkpoint). The OS drops the lock when the launcher dies, however."""
 
     def __init__(self, run_dir: str):
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
         self.path = Path(run_dir) / ".launch.lock"
-        self._file = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        try:
+            Path(run_dir).mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "a+")  # noqa: SIM115 - held until release()
+        except (FileExistsError, NotADirectoryError):
+            raise LaunchError(f"--run-dir {run_dir} is not a folder (a file is in the way)") from None
+        except OSError as e:
+            raise LaunchError(f"--run-dir {run_dir} cannot be written: {e.strerror}") from None
         try:
             fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -151,6 +190,10 @@ class RunDirLock:
             self._file.close()
             raise LaunchError(f"{run_dir} is in use by a running launch ({holder}): stop it first, or choose "
                               f"another --run-dir") from None
+        except OSError as e:  # ENOLCK: an NFS mount without a lock daemon
+            self._file.close()
+            raise LaunchError(f"--run-dir {run_dir} cannot be locked ({e.strerror}): its filesystem keeps no locks "
+                              "(NFS without a lock daemon?); choose a folder on a local disk") from None
         self._file.truncate(0)
         self._file.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
         self._file.flush()
@@ -178,10 +221,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--override changes a continued run's definition: it goes with --resume")
         else:
             config = Config.from_dict(typed, source=args.config or "flags")
+        config = reads_need_the_token_beyond_loopback(config, typed)
         check_inputs(config, continuation)  # before absolute_paths, so errors name the paths as the user typed them
+        token = read_token(config)
         lock = RunDirLock(config.run_dir)
     except (StimulusError, checkpoint.CheckpointError, LaunchError, StorageError, ConfigError, PrecisionError,
-            resume.ResumeError) as e:
+            resume.ResumeError, TokenError) as e:
         if continuation is not None:
             continuation.discard()
         console.error(str(e))
@@ -201,14 +246,31 @@ def main(argv: list[str] | None = None) -> int:
         console.line(f"fetched {', '.join([checkpoint.FILE_NAME, *fetched])} from {config.resume}")
         config = config.replace(resume=config.run_dir)
     try:
-        return _run(absolute_paths(config), console, continuation, command)
+        return _run(absolute_paths(config), console, token, continuation, command)
     finally:
         if continuation is not None:
             continuation.discard()
         lock.release()
 
 
-def _run(config: Config, console: Console, continuation: Continuation | None = None, command: str = "") -> int:
+def reads_need_the_token_beyond_loopback(config: Config, typed: dict) -> Config:
+    """--grpc-read-token is the default for a status service bound beyond this machine (reads
+    stay open on loopback, where the README's commands use them); --no-grpc-read-token opens them."""
+    if "grpc_read_token" in typed or config.grpc_read_token or is_loopback(config.grpc_address):
+        return config
+    return config.replace(grpc_read_token=True)
+
+
+def read_token(config: Config) -> str:
+    """The run's control token (choose_token), an unreadable --grpc-token-file a ConfigError."""
+    try:
+        return choose_token(config.grpc_token, config.grpc_token_file)
+    except OSError as e:
+        raise ConfigError(f"cannot read --grpc-token-file {config.grpc_token_file}: {e.strerror}") from None
+
+
+def _run(config: Config, console: Console, token: str, continuation: Continuation | None = None,
+         command: str = "") -> int:
     launcher = Launcher(config, continuation=continuation, command=command)
     stop_signals: list[int] = []
 
@@ -221,14 +283,8 @@ def _run(config: Config, console: Console, continuation: Continuation | None = N
     # From the start: a Ctrl-C while Ray starts (seconds) stops the run once it is up.
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    # The status service comes first: a taken port fails the launch before anything starts.
-    try:
-        token = resolve_token(config.run_dir, config.grpc_token, config.grpc_token_file)
-    except OSError as e:  # reading the given token file, or writing <run dir>/grpc_token
-        reading = config.grpc_token_file and str(e.filename) == str(config.grpc_token_file)
-        console.error(f"cannot read --grpc-token-file {config.grpc_token_file}: {e.strerror}" if reading
-                      else f"cannot write the run's token to {e.filename}: {e.strerror} (check --run-dir)")
-        return 2
+    # Before anything is written: the token (in memory), the status service (a taken port), Ray
+    # (an unreachable cluster) and the cluster's CPUs; then the token file, then the run.
     try:
         grpc_server, grpc_address = serve_status(launcher, config, token)
     except GrpcError as e:
@@ -240,9 +296,18 @@ def _run(config: Config, console: Console, continuation: Continuation | None = N
     except LaunchError as e:
         console.error(str(e))
         grpc_server.stop()
-        return 1
+        return 2
     import ray
 
+    try:
+        check_capacity(config, ray.cluster_resources().get("CPU", 0))
+        write_token(config.run_dir, token)
+    except (LaunchError, OSError) as e:
+        console.error(f"{how}, but {e}" if isinstance(e, LaunchError) else f"cannot write the run's token to "
+                      f"{e.filename}: {e.strerror} (check --run-dir)")
+        grpc_server.stop()
+        ray.shutdown()
+        return 2
     try:
         console.started(how, ray.cluster_resources().get("CPU", 0), grpc_address, token_path(config), dashboard)
         for warning in (staleness_warning(config.max_staleness, config.workers, config.mode), plaintext_warning(config)):

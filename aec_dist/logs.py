@@ -39,7 +39,8 @@ class JsonlLogger:
         self._lock = threading.Lock()
 
     def write(self, values: dict[str, Any], step: int) -> None:
-        line = (json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True) + "\n").encode()
+        # default=repr: a value JSON cannot encode is written as its repr, never drops the record
+        line = (json.dumps({"step": step, "time": time.time(), **values}, allow_nan=True, default=repr) + "\n").encode()
         with self._lock:
             end = os.lseek(self._fd, 0, os.SEEK_END)
             try:
@@ -52,6 +53,13 @@ class JsonlLogger:
                 except OSError:
                     pass
                 raise LogWriteError(f"{self.path}: {e.strerror or e}") from e
+
+    def sync(self) -> None:
+        """The lines written so far on the disk (fsync): a checkpoint saved next is not ahead of
+        the log even after an OS or node crash."""
+        with self._lock:
+            if self._fd >= 0:
+                os.fsync(self._fd)
 
     def close(self) -> None:
         with self._lock:

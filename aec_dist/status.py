@@ -23,7 +23,7 @@ from google.protobuf.json_format import MessageToDict
 
 from aec_dist.config import MAX_WORKERS
 from aec_dist.sim.head import JOINTS
-from aec_dist.status_service import MIN_INTERVAL_S, TOKEN_ENV
+from aec_dist.status_service import MIN_INTERVAL_S, TOKEN_ENV, is_loopback
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 
@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                         f"${TOKEN_ENV}")
     parser.add_argument("--tls-ca", default="", metavar="PEM",
                         help="connect over TLS, trusting this certificate (a run with --grpc-tls-cert)")
+    parser.add_argument("--insecure", action="store_true",
+                        help="send the token to a non-loopback address without TLS (refused otherwise)")
     args = parser.parse_args(argv)
     if args.interval < 0 or 0 < args.interval < MIN_INTERVAL_S:
         parser.error(f"--interval must be 0 (on change) or >= {MIN_INTERVAL_S}")
@@ -109,8 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         stub = pb_grpc.StatusServiceStub(channel)
         try:
             if args.watch:
-                for status in stub.WatchStatus(pb.WatchStatusRequest(interval_s=args.interval), metadata=metadata):
-                    show(status, args.json)
+                watch(stub, args, metadata)
             else:
                 show(stub.GetStatus(pb.GetStatusRequest(), timeout=args.timeout, metadata=metadata), args.json)
         except grpc.RpcError as e:
@@ -125,6 +126,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def watch(stub, args: argparse.Namespace, metadata) -> None:
+    """Show each status the run sends until it ends; a stream the server closes (its connection's
+    age, a restart of the service) is opened again, once the previous one had delivered."""
+    while True:
+        delivered = False
+        try:
+            for status in stub.WatchStatus(pb.WatchStatusRequest(interval_s=args.interval), metadata=metadata):
+                delivered = True
+                show(status, args.json)
+                if status.state in ("done", "stopped", "failed"):
+                    return
+            return
+        except grpc.RpcError as e:
+            if not (delivered and e.code() == grpc.StatusCode.UNAVAILABLE):
+                raise
+            time.sleep(1.0)
+
+
 def read_token(args: argparse.Namespace, parser: argparse.ArgumentParser, required: bool) -> str:
     try:
         token = (Path(args.token_file).read_text().strip() if args.token_file
@@ -133,6 +152,9 @@ def read_token(args: argparse.Namespace, parser: argparse.ArgumentParser, requir
         parser.error(f"cannot read --token-file {args.token_file}: {e.strerror}")
     if required and not token:
         parser.error(f"--resize needs the run's token: --token-file <run dir>/grpc_token, or ${TOKEN_ENV}")
+    if token and not args.tls_ca and not args.insecure and not is_loopback(args.address):
+        parser.error(f"the token would cross the network to {args.address} in plaintext: connect over TLS with "
+                     "--tls-ca (a run with --grpc-tls-cert), or give --insecure to send it anyway")
     return token
 
 

@@ -22,6 +22,7 @@ import dataclasses
 import hmac
 import math
 import os
+import re
 import secrets
 import tempfile
 import threading
@@ -43,10 +44,27 @@ TOKEN_FILE = "grpc_token"
 WATCH_POLL_S = 0.25
 MIN_INTERVAL_S = 0.1
 MAX_STREAMS = 16
+ANONYMOUS_STREAMS = 8
+"""Of the MAX_STREAMS WatchStatus streams, those a caller without the token may hold: the rest
+stay for token holders (a dashboard, the status CLI), whatever anonymous clients open."""
+MAX_CONCURRENT_RPCS = 64
+SERVER_OPTIONS = [("grpc.so_reuseport", 0),
+                  ("grpc.keepalive_time_ms", 60_000), ("grpc.keepalive_timeout_ms", 20_000),
+                  ("grpc.http2.min_ping_interval_without_data_ms", 30_000),
+                  ("grpc.max_connection_idle_ms", 600_000),
+                  # a connection lives an hour (streams get 5 min more to end); `status --watch` reconnects
+                  ("grpc.max_connection_age_ms", 3_600_000), ("grpc.max_connection_age_grace_ms", 300_000)]
+"""Dead peers found by keepalive, idle and old connections closed: no client holds a slot for ever."""
 MAX_HISTORY_POINTS = 5000
 PRIVATE_CONFIG = ("run_dir", "resume", "storage", "stimuli", "address", "grpc_token_file", "grpc_tls_cert",
                   "grpc_tls_key")
 """Config fields an open read does not show: where the run's files, copies and cluster are."""
+
+
+def is_loopback(address: str) -> bool:
+    """Whether a host:port (or host) stays on this machine."""
+    host = address.rpartition(":")[0] if ":" in address and not address.endswith("]") else address
+    return host.strip("[]") in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 class GrpcError(RuntimeError):
@@ -70,12 +88,29 @@ class RunControl(Protocol):
 TOKEN_ENV = "AEC_GRPC_TOKEN"
 
 
-def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
+MIN_TOKEN_BYTES = 16
+"""A token given (not generated: 32 random bytes) must be at least this long."""
+
+
+class TokenError(ValueError):
+    """A control token that is too short to keep anyone out."""
+
+
+def choose_token(given: str = "", token_file: str = "") -> str:
     """The control token: from --grpc-token-file, else the AEC_GRPC_TOKEN environment
-    variable, else --grpc-token, else a new one. Written to <run dir>/grpc_token with mode
-    0600 (where a user or script reads it); never into run.json, checkpoints or logs."""
-    token = (Path(token_file).read_text().strip() if token_file else "") or os.environ.get(TOKEN_ENV, "") \
-        or given or secrets.token_urlsafe(32)
+    variable, else --grpc-token, else a new one (OSError for an unreadable file, TokenError
+    for a given one shorter than MIN_TOKEN_BYTES)."""
+    chosen = (Path(token_file).read_text().strip() if token_file else "") or os.environ.get(TOKEN_ENV, "") or given
+    if chosen and len(chosen.encode()) < MIN_TOKEN_BYTES:
+        source = "--grpc-token-file" if token_file else TOKEN_ENV if os.environ.get(TOKEN_ENV) else "--grpc-token"
+        raise TokenError(f"the control token of {source} has {len(chosen.encode())} bytes: give at least "
+                         f"{MIN_TOKEN_BYTES} (or none: one is generated)")
+    return chosen or secrets.token_urlsafe(32)
+
+
+def write_token(run_dir: str, token: str) -> None:
+    """Write the token to <run dir>/grpc_token with mode 0600 (where a user or script reads
+    it); never into run.json, checkpoints or logs."""
     path = Path(run_dir) / TOKEN_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     # a new file, 0600 from its creation (mkstemp), moved over the old one: the token is never
@@ -88,7 +123,24 @@ def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
+    """choose_token, written to the run directory (write_token)."""
+    token = choose_token(given, token_file)
+    write_token(run_dir, token)
     return token
+
+
+PRIVATE_TEXT = ("storage_error", "writer_error", "view_error", "stop_reason", "error")
+"""Status texts that can name the run's files or its storage: an open read gets them redacted."""
+_URI = re.compile(r"\b[a-zA-Z][a-zA-Z0-9+.-]*://\S+")
+_PATH = re.compile(r"(?<![\w.:/-])/(?:[^\s'\"(),;]+)")
+
+
+def redact(text: str) -> str:
+    """A status text with its URIs and absolute paths replaced by <uri> and <path> (an open read)."""
+    return _PATH.sub("<path>", _URI.sub("<uri>", text))
 
 
 def to_proto(status: Status, private: bool = True) -> pb.Status:
@@ -111,7 +163,10 @@ def to_proto(status: Status, private: bool = True) -> pb.Status:
         elif f.name in ("latest_test", "latest_large_test"):
             getattr(msg, f.name).CopyFrom(_test(value))
         elif f.name == "last_checkpoint" and not private:  # its path names the run directory
-            msg.last_checkpoint.CopyFrom(_message(pb.CheckpointInfo, value, path="<set>" if value.path else ""))
+            msg.last_checkpoint.CopyFrom(_message(pb.CheckpointInfo, value, path="<set>" if value.path else "",
+                                                  error=redact(value.error)))
+        elif f.name in PRIVATE_TEXT and not private:
+            setattr(msg, f.name, redact(value))
         elif f.message_type is not None and not f.is_repeated:
             getattr(msg, f.name).CopyFrom(_message(getattr(pb, f.message_type.name), value))
         elif f.message_type is not None:  # a map
@@ -150,6 +205,7 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
         self._token = f"Bearer {token}".encode()
         self.read_token = read_token
         self.streams = 0
+        self.anonymous_streams = 0
         # control calls and reads each in a pool of their own: a slow GetHistory never delays a StopRun
         self._control = ThreadPoolExecutor(2, thread_name_prefix="grpc-control")
         self._reads = ThreadPoolExecutor(2, thread_name_prefix="grpc-reads")
@@ -189,7 +245,12 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
         if self.streams >= MAX_STREAMS:
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{MAX_STREAMS} WatchStatus streams are open "
                                 "already: close one, or poll with GetStatus")
+        if not private and self.anonymous_streams >= ANONYMOUS_STREAMS:
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{ANONYMOUS_STREAMS} WatchStatus streams without "
+                                "the token are open already (the others are kept for token holders): poll with "
+                                "GetStatus, or watch with the token")
         self.streams += 1
+        self.anonymous_streams += not private
         try:
             last = None
             while True:
@@ -203,6 +264,7 @@ class StatusServicer(pb_grpc.StatusServiceServicer):
                 await asyncio.sleep(interval if interval > 0 else WATCH_POLL_S)
         finally:
             self.streams -= 1
+            self.anonymous_streams -= not private
 
     async def GetHistory(self, request, context):
         await self._read(context)
@@ -319,7 +381,7 @@ class StatusServer:
             raise GrpcError(f"cannot serve gRPC on {self.address}: {errors[0]}")
 
     async def _start(self) -> None:
-        server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
+        server = grpc.aio.server(options=SERVER_OPTIONS, maximum_concurrent_rpcs=MAX_CONCURRENT_RPCS)
         self._servicer = StatusServicer(self.run, self.token, self.read_token)
         server.add_generic_rpc_handlers((_handlers(self._servicer),))
         self._health = health.aio.HealthServicer()

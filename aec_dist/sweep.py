@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, parse_value, worker_cpus
+from aec_dist.config import Config, ConfigError, build_parser, config_from_args, parse_value, typed_values, worker_cpus
 from aec_dist.hardware import machine
 from aec_dist.interfaces import Status
 from aec_dist.learner.checkpoint import CheckpointError
@@ -414,7 +414,8 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
             StimulusSet("" if other == BUILTIN else other)
         except StimulusError as e:
             raise SweepError(f"--cross-stimuli: {e}") from None
-    base = launch.absolute_paths(config_from_args(args, parser))
+    base = launch.absolute_paths(launch.reads_need_the_token_beyond_loopback(config_from_args(args, parser),
+                                                                             typed_values(args)))
     grid, seeds = parse_grid(args.grid), parse_seeds(args.seeds)
     spec = {"base": base.persistable(), "grid": {"seed": seeds, "reward": args.rewards, **grid},
             "trials": trials(seeds, args.rewards, grid),

@@ -38,6 +38,9 @@ from aec_dist.param_server.wire import WeightsClient, encode_gradient
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
 
+FIRST_FETCH_TRIES, FIRST_FETCH_RETRY_S = 30, 2.0
+"""A worker's first weights: tries (a push needs the version it played on) and the pause between."""
+
 
 class SimulatorWorker:
     def __init__(self, config: Config, index: int, server_name: str):
@@ -60,7 +63,11 @@ class SimulatorWorker:
         self.restarts = hello["restarts"]
         self.rng = worker_rng(config.seed, index, self.restarts, hello["resumed_at"])
         self.weights = WeightsClient(self.net)
-        self._adopt(*ray.get(self.server.latest.remote()))
+        for _ in range(FIRST_FETCH_TRIES):  # a worker starting while a shard is dead: the server republishes
+            self._adopt(*ray.get(self.server.latest.remote()))
+            if self.weights.tag is not None:
+                break
+            time.sleep(FIRST_FETCH_RETRY_S)
 
     def _perturb(self, index: int) -> None:
         """The --perturb change in force at the server's episode count, from the next episode on."""

@@ -12,7 +12,6 @@ random streams' states (JSON: numpy's 128-bit PCG64 states are plain ints there)
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import tempfile
@@ -97,12 +96,10 @@ def save(ckpt: Checkpoint, path: str | Path) -> Path:
         payload.update(replay=replay, replay_sha256=_digest(_replay_tensors(replay)))
     if ckpt.streams:
         payload["streams"] = json.dumps(ckpt.streams)
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(buffer.getvalue())
+            torch.save(payload, f)  # into the file itself: no second copy of the replay buffers in memory
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -30,6 +30,10 @@ class Snapshot:
     """Each worker's mirrored replay buffer (Mirrors.states())."""
 
 
+CLOSE_UPLOAD_S = 120.0
+"""At the end, how long the last checkpoint's copy to --storage may take."""
+
+
 class Durability:
     def __init__(self, config: Config, run_id: str, layout: list, state: Callable[[Any], tuple],
                  restored: bool, version: int, restarted: bool = False):
@@ -49,6 +53,15 @@ class Durability:
                 self.storage.claim(run_id)
         self.syncer = (Syncer(self.storage, Path(config.run_dir), config.storage_sync_s, run_id)
                        if self.storage is not None else None)
+        # the copy to --storage, on a thread of its own: a slow or hung storage never holds the log's
+        # writer; only the newest checkpoint waits to be copied
+        self._upload: tuple[Path, int] | None = None
+        self._upload_wake = threading.Condition()
+        self._uploading_since: float | None = None
+        self._closing = False
+        if self.storage is not None:
+            self._uploader = threading.Thread(target=self._upload_loop, name="aec-checkpoint-upload", daemon=True)
+            self._uploader.start()
 
     def save(self, snapshot: Snapshot) -> dict:
         version = snapshot.version
@@ -69,12 +82,38 @@ class Durability:
                 return dict(self.last)
             self.last = {"path": str(path), "version": version, "time": time.time()}
             if self.storage is not None:
-                try:
-                    self.storage.upload(path, run_id=self.run_id)
-                    self.last["stored"] = self.storage.uri
-                except Exception as e:  # noqa: BLE001 - the local checkpoint stands; the status says so
-                    self.last["error"] = f"version {version} not copied to {self.storage.uri}: {e}"
+                with self._upload_wake:
+                    self._upload = (path, version)
+                    self._upload_wake.notify()
             return dict(self.last)
+
+    def _upload_loop(self) -> None:
+        while True:
+            with self._upload_wake:
+                while self._upload is None and not self._closing:
+                    self._upload_wake.wait()
+                if self._upload is None:
+                    return
+                (path, version), self._upload = self._upload, None
+                self._uploading_since = time.monotonic()
+            try:  # (a save replacing the file meanwhile leaves this read on the file it opened)
+                self.storage.upload(path, run_id=self.run_id)
+                outcome = {"stored": self.storage.uri}
+            except Exception as e:  # noqa: BLE001 - the local checkpoint stands; the status says so
+                outcome = {"error": f"version {version} not copied to {self.storage.uri}: {e}"}
+            finally:
+                self._uploading_since = None
+            with self._lock:
+                if self.last["version"] == version:
+                    self.last.update(outcome)
+
+    def stuck(self, bound_s: float) -> str:
+        """Why the copy to --storage is to be taken as failed ("" if it is not): one upload has
+        taken longer than bound_s (a storage that hangs)."""
+        since = self._uploading_since
+        if since is None or time.monotonic() - since <= bound_s:
+            return ""
+        return f"the checkpoint's copy to --storage has been stuck for {time.monotonic() - since:.0f} s (a hung storage?)"
 
     def refused(self, version: int, why: str) -> dict:
         """A checkpoint not written (the log is behind it): said, the last one stands."""
@@ -90,8 +129,16 @@ class Durability:
         return self.syncer.error if self.syncer is not None else ""
 
     def close(self) -> str:
-        """The last copy to --storage, with everything closed and flushed; why it failed ("" if not)."""
+        """The last copies to --storage (the checkpoint's, then the logs', everything closed and
+        flushed); why one failed ("" if not)."""
         if self.syncer is None:
             return ""
+        with self._upload_wake:  # the last checkpoint's copy first (bounded: a hung storage loses only it)
+            self._closing = True
+            self._upload_wake.notify()
+        self._uploader.join(timeout=CLOSE_UPLOAD_S)
         self.syncer.stop()
-        return self.syncer.error
+        if self._uploader.is_alive():
+            return f"the last checkpoint's copy did not finish within {CLOSE_UPLOAD_S:.0f} s"
+        copy_error = self.last.get("error", "")  # (the last checkpoint's upload, if it failed)
+        return self.syncer.error or (copy_error if "not copied" in copy_error else "")

@@ -12,9 +12,11 @@ the run cleanly; no line is ever torn (the log is cut back to the last whole one
 from __future__ import annotations
 
 import collections
+import dataclasses
 import queue
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -56,6 +58,10 @@ class Recorder:
         status's writer_error."""
         self._pending: collections.deque = collections.deque()  # records whose log write failed, in order
         self._lock = threading.Lock()  # history: the writer appends, status and curves read
+        self._snapshot: Any = None  # the newest checkpoint snapshot not saved yet (one, however slow the saves)
+        self.superseded = 0
+        """Due checkpoints replaced by a newer one before the writer reached them (saves slower than the cadence)."""
+        self._busy_since: float | None = None  # when the writer took the item it is on
         self._outbox: queue.Queue | None = None
         if background:
             self._outbox = queue.Queue()
@@ -85,6 +91,13 @@ class Recorder:
 
     # --- from the push and control threads ---
     def emit(self, item: LogRecord) -> None:
+        if isinstance(item, PushRecord) and item.checkpoint is not None:
+            # Only the newest snapshot waits (each is ~18 MB and the buffers): an older one not
+            # saved yet is dropped; the record keeps the version it is to be saved after.
+            with self._lock:
+                self.superseded += self._snapshot is not None
+                self._snapshot = item.checkpoint
+            item = dataclasses.replace(item, checkpoint=item.checkpoint.version)
         if isinstance(item, PushRecord) and item.applied:
             with self._lock:
                 self._block.append({"step": item.step, **item.summary})
@@ -123,6 +136,22 @@ class Recorder:
                 return False
         return not self._pending
 
+    def sync(self) -> None:
+        """The log on the disk before a checkpoint is saved (a failure is a view error: the run goes on)."""
+        try:
+            self.log.sync()
+        except OSError as e:
+            self.view_error = f"the log could not be synced before a checkpoint: {e}"
+
+    def stuck(self, bound_s: float) -> str:
+        """Why the writer is to be taken as failed ("" if it is not): one item (a log write, a
+        checkpoint save) has held it longer than bound_s (a hung disk or NFS mount)."""
+        since = self._busy_since
+        if since is None or time.monotonic() - since <= bound_s:
+            return ""
+        return (f"the log writer has been stuck for {time.monotonic() - since:.0f} s on one record or checkpoint "
+                f"(a hung disk?); {self.backlog()} record(s) wait")
+
     def backlog(self) -> int:
         return (self._outbox.qsize() if self._outbox is not None else 0) + len(self._pending)
 
@@ -139,6 +168,7 @@ class Recorder:
                 item = False  # retry what waits
             if item is None:
                 break
+            self._busy_since = time.monotonic()
             try:
                 if item is False or isinstance(item, threading.Event):  # a drain() marker: all before it handled
                     self._flush_pending()
@@ -148,6 +178,7 @@ class Recorder:
                 self.view_error = f"{type(e).__name__}: {e}"
                 print(f"parameter server: writing a record failed: {self.view_error}", file=sys.stderr, flush=True)
             finally:
+                self._busy_since = None
                 if isinstance(item, threading.Event):
                     item.set()
 
@@ -199,7 +230,14 @@ class Recorder:
             self.view_error = f"{type(e).__name__}: {e}"
             print(f"parameter server: a view of the log failed: {self.view_error}", file=sys.stderr, flush=True)
         if isinstance(item, PushRecord) and item.checkpoint is not None:
-            self.save(item.checkpoint)
+            with self._lock:  # (a newer snapshot replaced it: that one is saved after its own record)
+                snapshot = self._snapshot if self._snapshot is not None and self._snapshot.version == item.checkpoint \
+                    else None
+                if snapshot is not None:
+                    self._snapshot = None
+            if snapshot is not None:
+                self.sync()
+                self.save(snapshot)
 
     def close(self, timeout: float = 60.0) -> None:
         if self._outbox is not None:

@@ -78,6 +78,7 @@ class ParameterServer:
         restarted = _restarted_by_ray()
         source, ckpt = restore_source(self.ckpt_path, run_id, resume, self.layout)
         self.restored_from, averaged = str(source or ""), None
+        self.restored_version = ckpt.version if ckpt is not None else 0
         if ckpt is not None:
             flat, self.version, averaged = ckpt.weights, ckpt.version, ckpt.averaged
             adam.load_state_dict(ckpt.adam)
@@ -127,8 +128,11 @@ class ParameterServer:
         learner = self.config.mode == "learner"
         with self._lock:
             self.workers.heartbeat(push.worker, now)
-            staleness = 0 if learner else self.version - push.base.version  # learner mode: never stale
-            reason, admitted = self._admit(push, staleness, summary)
+            if push.base is None:  # played on weights it never got (a worker's fetches all met a dead shard)
+                staleness, reason, admitted = 0, DropReason.MALFORMED, None
+            else:
+                staleness = 0 if learner else self.version - push.base.version  # learner mode: never stale
+                reason, admitted = self._admit(push, staleness, summary)
         gradient = None
         if reason is None:
             gradient, losses = self.applier.compute(push, admitted)
@@ -273,6 +277,7 @@ class ParameterServer:
             snapshot = self._snapshot()
         if not self.recorder.drain():
             return self.durability.refused(snapshot.version, f"the log is behind ({self.recorder.error})")
+        self.recorder.sync()
         return self.durability.save(snapshot)
 
     def _snapshot(self) -> Snapshot:
@@ -316,6 +321,12 @@ class ParameterServer:
         return self.durability.close()
 
 
+WRITER_STUCK_S = 300.0
+"""One log record or checkpoint holding the writer this long is a writer error: the run stops."""
+UPLOAD_STUCK_S = 900.0
+"""One checkpoint copy to --storage taking this long is a writer error too (a hung storage)."""
+
+
 def budget_reached(config: Config, episodes: int) -> bool:
     """Whether the run's --episodes are done (0: no budget, it runs until stopped)."""
     return bool(config.episodes and episodes >= config.episodes)
@@ -350,8 +361,13 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
         mode=config.mode, perturbation=server.schedule.state(k).text(),
         perturbation_since=server.schedule.changes[k][0] if k >= 0 else 0, perturbation_index=k,
         learner_device=server.applier.device_text() if config.mode == "learner" else "",
-        shard_versions=[shard["version"] for shard in shards], shards=shards, writer_error=server.recorder.error,
-        storage_error=server.durability.storage_error(), counters=counters, restored_from=server.restored_from,
+        shard_versions=[shard["version"] for shard in shards], shards=shards,
+        writer_error=(server.recorder.error or server.recorder.stuck(WRITER_STUCK_S)
+                      or server.durability.stuck(UPLOAD_STUCK_S)),
+        view_error=server.recorder.view_error,
+        storage_error=server.durability.storage_error(), restored_from=server.restored_from,
+        counters={**counters, "checkpoints_superseded": server.recorder.superseded},
+        restored_version=server.restored_version,
         log_gap=server.log_gap, started=server.started)
 
 

@@ -140,7 +140,8 @@ def progress_line(status: Status, elapsed: float, start_episodes: int = 0) -> st
                                          if j in test.joints else "") for j in JOINTS)
                  if test.available else "test: pending")
     trouble = [f"LOG NOT WRITTEN: {status.writer_error}" if status.writer_error else "",
-               f"storage: {status.storage_error}" if status.storage_error else ""]
+               f"storage: {status.storage_error}" if status.storage_error else "",
+               f"view: {status.view_error}" if status.view_error else ""]
     return (f"[{elapsed / 60:6.1f} min, {eta}] episodes {status.episodes}/{target} ({t.episodes_per_s:.2f}/s)  "
             f"version {status.weight_version} ({t.updates_per_s:.2f} updates/s, {dropped} dropped)  "
             + (f"learner backlog {status.push_backlog:.1f}  " if status.mode == "learner"

@@ -14,7 +14,7 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.learner.update import resolve_precision, resolve_update_impl
 from aec_dist.run.console import Console
 from aec_dist.run.launcher import Launcher
-from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer
+from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, is_loopback
 
 POLL_S = 1.0
 """How often the launcher refreshes the status (and the gRPC service's view of it)."""
@@ -56,8 +56,7 @@ def grpc_host(address: str) -> str:
 
 def plaintext_warning(config: Config) -> str:
     """A warning for a status service served in plaintext beyond this machine ("" if none)."""
-    host = grpc_host(config.grpc_address).strip("[]")
-    if config.grpc_tls_cert or host in ("127.0.0.1", "localhost", "::1"):
+    if config.grpc_tls_cert or is_loopback(config.grpc_address):
         return ""
     return (f"warning: the status service listens on {config.grpc_address} in plaintext: anyone who reaches it can "
             "read the run's status" + ("" if config.grpc_read_token else " (--grpc-read-token keeps reads to token "

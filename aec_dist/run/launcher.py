@@ -6,6 +6,7 @@ shows. Its state is a RunState (one lock, read by the gRPC service's threads).""
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 import uuid
@@ -42,14 +43,29 @@ class ResizeError(ValueError):
     """A resize that cannot be done (bad count, no free CPU): the run goes on unchanged."""
 
 
-def check_learner_memory(config: Config, workers: int, available_bytes: float) -> None:
-    """Learner mode keeps every worker's replay buffer with its patches (~98 MB per worker):
-    refuse a count whose mirrors would take more than half the learner node's free memory."""
-    need = workers * mirror_bytes(config.buffer_size, learner=True)
-    if config.mode == "learner" and need > available_bytes / 2:
-        raise ConfigError(f"--mode learner with {workers} workers keeps {need / 2**30:.1f} GiB of replay buffers on "
-                          f"the learner's node, more than half of its {available_bytes / 2**30:.1f} GiB free memory: "
-                          "use fewer workers, a smaller --buffer-size, or --mode gradients")
+def check_memory(config: Config, workers: int, available_bytes: float) -> None:
+    """The parameter server mirrors every worker's replay buffer (learner mode: with its patches,
+    ~98 MB per worker at 1 000 transitions; gradients mode ~25 MB) and copies them into each
+    checkpoint's snapshot: refuse a count whose mirrors and that copy would take more than half
+    the server's node's free memory (a run that would be OOM-killed hours in, then at every restart)."""
+    mirrors = workers * mirror_bytes(config.buffer_size, learner=config.mode == "learner")
+    need = mirrors + workers * mirror_bytes(config.buffer_size, learner=False)  # + the snapshot's copy
+    if need > available_bytes / 2:
+        raise ConfigError(f"--workers {workers} with --buffer-size {config.buffer_size} keeps {need / 2**30:.1f} GiB "
+                          f"of replay buffers (mirrors and their checkpoint copy) on the parameter server's node, more "
+                          f"than half of its {available_bytes / 2**30:.1f} GiB free memory: use fewer workers or a "
+                          "smaller --buffer-size" + (", or --mode gradients" if config.mode == "learner" else ""))
+
+
+def free_memory() -> float:
+    """This node's memory available now (MemAvailable; the parameter server runs on the launcher's node)."""
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
 
 
 def with_learner_device(config: Config, node_gpus: float | None = None) -> Config:
@@ -74,6 +90,20 @@ def with_learner_device(config: Config, node_gpus: float | None = None) -> Confi
     return config.replace(learner_device="cuda" if node_gpus >= 1 and cuda else "cpu")
 
 
+def check_capacity(cfg: Config, cpus: float) -> None:
+    """LaunchError if the cluster's CPUs cannot hold the workers (and the learner) now and the
+    run does not wait for nodes to join (--wait-for-nodes)."""
+    from aec_dist.param_server import server
+
+    learner = server.learner_cpus(cfg)
+    each = worker_cpus(cfg.cpus_per_worker)
+    if cpus < cfg.workers * each + learner - 1e-9 and not cfg.wait_for_nodes:
+        raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner else "")
+                          + f": the cluster has {cpus:g} CPUs and each worker needs {each:g} (start more nodes, "
+                          f"use --workers {max(1, int((cpus - learner) / each))}, share cores with "
+                          f"--cpus-per-worker, or on an autoscaling cluster --wait-for-nodes)")
+
+
 class Launcher:
     def __init__(self, config: Config, run_id: str | None = None, reserved: Any = None,
                  continuation: Continuation | None = None, command: str = ""):
@@ -93,6 +123,7 @@ class Launcher:
         """Lines for the console: workers lost and back, the server restarted, resizes, perturbations."""
         self._resize_lock = threading.Lock()
         self._perturbation_seen = -1
+        self._superseded = 0
         self._told = ""  # the server incarnation last told the worker count
 
     # --- start ---
@@ -105,21 +136,14 @@ class Launcher:
             self.config = with_learner_device(self.config)
             self.run.config = self.config.persistable()
         cfg = self.config
-        cpus = ray.cluster_resources().get("CPU", 0)
+        if self.reserved is None:
+            check_capacity(cfg, ray.cluster_resources().get("CPU", 0))
         learner = server.learner_cpus(cfg)
-        each = worker_cpus(cfg.cpus_per_worker)
-        if self.reserved is None and cpus < cfg.workers * each + learner - 1e-9 and not cfg.wait_for_nodes:
-            raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner
-                                                                         else "")
-                              + f": the cluster has {cpus:g} CPUs and each worker needs {each:g} (start more nodes, "
-                              f"use --workers {max(1, int((cpus - learner) / each))}, share cores with "
-                              f"--cpus-per-worker, or on an autoscaling cluster --wait-for-nodes)")
         node = ray.get_runtime_context().get_node_id()
-        if cfg.mode == "learner":
-            try:
-                check_learner_memory(cfg, cfg.workers, node_resource(node, "memory"))
-            except ConfigError as e:
-                raise LaunchError(str(e)) from None
+        try:
+            check_memory(cfg, cfg.workers, free_memory())
+        except ConfigError as e:
+            raise LaunchError(str(e)) from None
         name = server.actor_name(self.run_id)
         self.pool = WorkerPool(cfg, name, self.run_id, self.reserved)
         try:
@@ -162,8 +186,7 @@ class Launcher:
             raise ResizeError("this run's CPUs are a sweep trial's reservation: its worker count is fixed")
         try:
             check_staleness_bound(self.config.max_staleness, count, self.config.mode)
-            if self.config.mode == "learner":
-                check_learner_memory(self.config, count, node_resource(self.run.status.server_node_id, "memory"))
+            check_memory(self.config, count - len(self.pool.active()), free_memory())  # the new ones
         except ConfigError as e:
             raise ResizeError(str(e)) from None
         with self._resize_lock:  # one resize at a time; polls go on while it waits for CPUs
@@ -214,6 +237,12 @@ class Launcher:
         if status.writer_error and self.run.request_stop(f"the run's log cannot be written ({status.writer_error})"):
             # a full disk: end cleanly now (the records wait in the server's memory) rather than train unlogged
             self.events.append(f"stopping: the run's log cannot be written: {status.writer_error}")
+        superseded = status.counters.get("checkpoints_superseded", 0)
+        if superseded > self._superseded:  # saves slower than the cadence: only the newest waits (memory bounded)
+            self.events.append(f"checkpoint: {superseded - self._superseded} due checkpoint(s) replaced by a newer "
+                               f"one before they were saved (a save takes longer than --checkpoint-every "
+                               f"{self.config.checkpoint_every} updates; raise it)")
+            self._superseded = superseded
         if status.perturbation_index != self._perturbation_seen:
             if status.perturbation_index >= 0:
                 self.events.append(f"perturbation from episode {status.perturbation_since}: {status.perturbation}")

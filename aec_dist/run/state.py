@@ -35,6 +35,8 @@ class WorkerHealth:
 
     crash_loop_restarts: int = 5
     crash_loop_window_s: float = 300.0
+    max_restarts: int = 1000
+    """A worker's restarts in all that fail the run (RLlib's max_num_env_runner_restarts)."""
     losses: dict[int, str] = field(default_factory=dict)
     """Why each worker was last lost (kept after it is back)."""
     _nodes: dict[int, set[str]] = field(default_factory=dict)
@@ -84,6 +86,8 @@ class WorkerHealth:
                 if len(times) >= self.crash_loop_restarts:
                     raise CrashLoop(f"worker {i} restarted {len(times)} times in {self.crash_loop_window_s:.0f} s "
                                     f"(last lost: {why})")
+                if restarts >= self.max_restarts:
+                    raise CrashLoop(f"worker {i} restarted {restarts} times, its budget (last lost: {why})")
             elif i in self._lost and w.state == "running" and not silent and node in alive_nodes:
                 events.append(f"worker {i} back on node {node[:12]}")
                 self._lost.discard(i)
@@ -101,14 +105,26 @@ class ServerHealth:
 
     crash_loop_restarts: int = 5
     crash_loop_window_s: float = 300.0
+    no_progress_restarts: int = 3
+    """Restarts in a row from the same checkpoint version (a server killed at every save, however
+    slowly) that fail the run."""
+    max_restarts: int = 100
+    """Restarts in all that fail the run (RLlib keeps such a budget for its runners)."""
     _last: Status | None = None
     _times: deque = field(default_factory=deque)
+    _same_version: int = 0
+    _restarts: int = 0
+    _last_restored: int = -1
 
     def update(self, status: Status, now: float | None = None) -> list[str]:
         now = time.time() if now is None else now
         last, self._last = self._last, status
         if last is None or status.server_incarnation == last.server_incarnation:
             return []
+        self._restarts += 1
+        self._same_version = (self._same_version + 1 if self._same_version and status.restored_version
+                              == self._last_restored else 1)
+        self._last_restored = status.restored_version
         self._times.append(now)
         while self._times and now - self._times[0] > self.crash_loop_window_s:
             self._times.popleft()
@@ -122,6 +138,11 @@ class ServerHealth:
         if len(self._times) >= self.crash_loop_restarts:
             raise CrashLoop(f"the parameter server restarted {len(self._times)} times in "
                             f"{self.crash_loop_window_s:.0f} s (last: {line})")
+        if self._same_version >= self.no_progress_restarts:
+            raise CrashLoop(f"the parameter server restarted {self._same_version} times in a row from the checkpoint "
+                            f"at version {status.restored_version}, making no progress between (last: {line})")
+        if self._restarts >= self.max_restarts:
+            raise CrashLoop(f"the parameter server restarted {self._restarts} times, its budget (last: {line})")
         return [line]
 
 

@@ -17,7 +17,7 @@ class WatchStatusRequest(_message.Message):
     def __init__(self, interval_s: _Optional[float] = ...) -> None: ...
 
 class Status(_message.Message):
-    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id", "server_pid", "error", "workers_target", "writer_backlog", "push_backlog", "mode", "perturbation", "perturbation_since", "learner_device", "shard_versions", "latest_large_test", "writer_error", "storage_error")
+    __slots__ = ("run_id", "state", "config", "weight_version", "updates_applied", "updates_dropped", "episodes", "episodes_target", "workers", "throughput", "latest", "latest_test", "staleness", "last_checkpoint", "updated_at", "server_incarnation", "server_restarts", "stop_reason", "server_node_id", "server_pid", "error", "workers_target", "writer_backlog", "push_backlog", "mode", "perturbation", "perturbation_since", "learner_device", "shard_versions", "latest_large_test", "writer_error", "storage_error", "view_error")
     class ConfigEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -71,6 +71,7 @@ class Status(_message.Message):
     LATEST_LARGE_TEST_FIELD_NUMBER: _ClassVar[int]
     WRITER_ERROR_FIELD_NUMBER: _ClassVar[int]
     STORAGE_ERROR_FIELD_NUMBER: _ClassVar[int]
+    VIEW_ERROR_FIELD_NUMBER: _ClassVar[int]
     run_id: str
     state: str
     config: _containers.ScalarMap[str, str]
@@ -103,7 +104,8 @@ class Status(_message.Message):
     latest_large_test: TestErrors
     writer_error: str
     storage_error: str
-    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ..., server_pid: _Optional[int] = ..., error: _Optional[str] = ..., workers_target: _Optional[int] = ..., writer_backlog: _Optional[int] = ..., push_backlog: _Optional[float] = ..., mode: _Optional[str] = ..., perturbation: _Optional[str] = ..., perturbation_since: _Optional[int] = ..., learner_device: _Optional[str] = ..., shard_versions: _Optional[_Iterable[int]] = ..., latest_large_test: _Optional[_Union[TestErrors, _Mapping]] = ..., writer_error: _Optional[str] = ..., storage_error: _Optional[str] = ...) -> None: ...
+    view_error: str
+    def __init__(self, run_id: _Optional[str] = ..., state: _Optional[str] = ..., config: _Optional[_Mapping[str, str]] = ..., weight_version: _Optional[int] = ..., updates_applied: _Optional[int] = ..., updates_dropped: _Optional[_Mapping[str, int]] = ..., episodes: _Optional[int] = ..., episodes_target: _Optional[int] = ..., workers: _Optional[_Iterable[_Union[WorkerStatus, _Mapping]]] = ..., throughput: _Optional[_Union[Throughput, _Mapping]] = ..., latest: _Optional[_Mapping[str, float]] = ..., latest_test: _Optional[_Union[TestErrors, _Mapping]] = ..., staleness: _Optional[_Union[Staleness, _Mapping]] = ..., last_checkpoint: _Optional[_Union[CheckpointInfo, _Mapping]] = ..., updated_at: _Optional[float] = ..., server_incarnation: _Optional[str] = ..., server_restarts: _Optional[int] = ..., stop_reason: _Optional[str] = ..., server_node_id: _Optional[str] = ..., server_pid: _Optional[int] = ..., error: _Optional[str] = ..., workers_target: _Optional[int] = ..., writer_backlog: _Optional[int] = ..., push_backlog: _Optional[float] = ..., mode: _Optional[str] = ..., perturbation: _Optional[str] = ..., perturbation_since: _Optional[int] = ..., learner_device: _Optional[str] = ..., shard_versions: _Optional[_Iterable[int]] = ..., latest_large_test: _Optional[_Union[TestErrors, _Mapping]] = ..., writer_error: _Optional[str] = ..., storage_error: _Optional[str] = ..., view_error: _Optional[str] = ...) -> None: ...
 
 class WorkerStatus(_message.Message):
     __slots__ = ("index", "state", "node_id", "pid", "episodes", "last_staleness", "last_heartbeat", "heartbeat_age_s", "restarts", "last_loss")

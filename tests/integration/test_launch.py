@@ -81,8 +81,8 @@ def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(
     if bystander_cluster is None:
         assert out.returncode == 0 and "started an embedded local Ray (no cluster was running)" in out.stdout, out
     else:
-        assert out.returncode == 1 and "joined the running Ray cluster; 0 CPUs" in out.stdout, out.stdout
-        assert "cannot place 1 workers: the cluster has 0 CPUs" in out.stderr, out.stderr
+        assert out.returncode == 2, out.stdout + out.stderr
+        assert "joined the running Ray cluster, but cannot place 1 workers: the cluster has 0 CPUs" in out.stderr
 
 
 @pytest.mark.parametrize("mode,shards", [("gradients", 1), ("learner", 1), ("gradients", 3)],
@@ -107,24 +107,19 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
 
 
 @pytest.mark.parametrize("flags,code,message", [
-    (["--workers", "3"], 1, "cannot place 3 workers: the cluster has 2 CPUs"),
+    (["--workers", "3"], 2, "started an embedded local Ray (--address local), but cannot place 3 workers: the cluster "
+                            "has 2 CPUs"),
     (["--workers", "3", "--wait-for-nodes", "--placement-timeout-s", "3"], 1,
      "could not place 3 workers within 3 s"),  # waited for nodes that never came
-    (["--workers", "12", "--max-staleness", "8"], 2, "would drop most gradients"),
-    (["--resume", "nowhere/checkpoint.pt"], 2, "no checkpoint at nowhere/checkpoint.pt"),
-    (["--resume", "truncated.pt"], 2, "truncated.pt is not a readable checkpoint (corrupt or truncated)"),
-    (["--stimuli", "empty"], 2, "holds no images"),
-    (["--workers", "0"], 2, "workers must be > 0"),
-    (["--shards", "9"], 2, "shards must be in 1..7"),
-    (["--reward", "newest"], 2, "invalid choice"),
-    (["--grpc-token-file", "no-such-token"], 2, "no-such-token: No such file or directory"),
 ])
-def test_bad_input_is_a_clear_error(tmp_path, flags, code, message):
-    (tmp_path / "empty").mkdir()
-    (tmp_path / "truncated.pt").write_bytes(b"PK\x03\x04" + bytes(100))  # the start of a zip, cut short
+def test_a_run_the_cluster_cannot_hold_is_a_clear_error(tmp_path, flags, code, message):
+    """(Bad input found before Ray starts: tests/unit/test_launch_inputs.py.) Refused with
+    nothing of the run written (no token file); with --wait-for-nodes, after the wait."""
     out = launch([*flags, "--episodes", "4", "--run-dir", "run", *tiny()], cwd=tmp_path, timeout=120)
     assert out.returncode == code, out.stdout + out.stderr
     assert message in out.stderr
+    if code == 2:
+        assert out.stderr.count("error:") == 1 and not (tmp_path / "run" / "grpc_token").exists()
 
 
 def test_resume_continues_versions_and_counters(tmp_path):

@@ -99,15 +99,23 @@ def test_watch_delivers_updates(run):
     assert len(arrivals) == 3 and min(np.diff(arrivals)) >= 0.25  # paced by the interval (load only slows it)
 
 
-def test_watchers_are_capped_and_do_not_starve_unary_calls(run):
-    from aec_dist.status_service import MAX_STREAMS
+def test_watchers_are_capped_keep_slots_for_token_holders_and_do_not_starve_unary_calls(run):
+    """Anonymous clients hold at most ANONYMOUS_STREAMS streams (at interval 3600, say): a
+    token holder still gets one, up to MAX_STREAMS in all."""
+    from aec_dist.status_service import ANONYMOUS_STREAMS, MAX_STREAMS
 
-    streams = [run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)) for _ in range(MAX_STREAMS)]
-    firsts = [next(s) for s in streams]  # each is open: its first status has come
-    assert all(f.run_id for f in firsts)
+    watch = pb.WatchStatusRequest(interval_s=0)
+    streams = [run["stub"].WatchStatus(watch) for _ in range(ANONYMOUS_STREAMS)]
     try:
+        assert all(next(s).run_id for s in streams)  # each is open: its first status has come
         with pytest.raises(grpc.RpcError) as e:
-            next(run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)))
+            next(run["stub"].WatchStatus(watch))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "without the token" in e.value.details()
+        owned = [run["stub"].WatchStatus(watch, metadata=auth(run["token"])) for _ in range(MAX_STREAMS - len(streams))]
+        streams += owned
+        assert all(next(s).run_id for s in owned)
+        with pytest.raises(grpc.RpcError) as e:
+            next(run["stub"].WatchStatus(watch, metadata=auth(run["token"])))
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and f"{MAX_STREAMS} WatchStatus" in e.value.details()
         for _ in range(5):  # unary calls are answered meanwhile
             assert run["stub"].GetStatus(pb.GetStatusRequest(), timeout=10).state == "running"
@@ -280,9 +288,9 @@ def test_the_token_file_is_never_readable_by_others(tmp_path):
     old.write_text("old\n")
     os.chmod(old, 0o644)
     with open(old) as before:
-        assert resolve_token(str(tmp_path), given="new-token") == "new-token"
+        assert resolve_token(str(tmp_path), given="new-token-of-16-bytes") == "new-token-of-16-bytes"
         assert before.read() == "old\n"  # the 0644 file never held the new token
-    assert stat.S_IMODE(os.stat(old).st_mode) == 0o600 and old.read_text() == "new-token\n"
+    assert stat.S_IMODE(os.stat(old).st_mode) == 0o600 and old.read_text() == "new-token-of-16-bytes\n"
     assert [p.name for p in tmp_path.iterdir()] == ["grpc_token"]  # no temporary left behind
 
 

@@ -56,12 +56,14 @@ def test_apply_stale_nonfinite_and_restart(server):
     assert reply.reason == "restart"
     reply = push(actor, reply.latest, np.zeros(10, np.float32))
     assert reply.reason == "malformed"
+    # a push with no base version (a worker whose fetches all failed) is dropped, the server goes on
+    assert push(actor, None).reason == "malformed" and push(actor, reply.latest).latest.version == 4
     status = ray.get(actor.status.remote())
     d = status.updates_dropped
-    assert (status.updates_applied, d["stale"], d["nonfinite"], d["restart"], d["malformed"]) == (3, 1, 1, 1, 1)
+    assert (status.updates_applied, d["stale"], d["nonfinite"], d["restart"], d["malformed"]) == (4, 1, 1, 1, 2)
     assert status.counters["dropped_stale"] == 1  # as checkpoints keep them
-    assert status.staleness.histogram == {0: 1, 1: 1, 2: 1}
-    assert status.workers[0].episodes == 3 and status.latest["losses/x"] == 1.0
+    assert status.staleness.histogram == {0: 2, 1: 1, 2: 1}
+    assert status.workers[0].episodes == 4 and status.latest["losses/x"] == 1.0
 
 
 def test_weights_are_published_once_per_version(server):

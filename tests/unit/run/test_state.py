@@ -43,6 +43,11 @@ def test_restarts_in_a_loop_fail_the_run():
     health.update(table({0: {"restarts": 3}}), {"n1"}, now=120)
     with pytest.raises(CrashLoop, match="worker 0 restarted 3 times in 60 s"):
         health.update(table({0: {"restarts": 4}}), {"n1"}, now=130)
+    slow = WorkerHealth(max_restarts=3)  # slow restarts: only the total budget catches them
+    for k in range(3):
+        slow.update(table({0: {"restarts": k}}), {"n1"}, now=1000 * k)
+    with pytest.raises(CrashLoop, match="worker 0 restarted 3 times, its budget"):
+        slow.update(table({0: {"restarts": 3}}), {"n1"}, now=3000)
 
 
 def test_evaluations_fall_due_one_at_a_time():
@@ -108,15 +113,40 @@ def test_a_server_restart_is_one_line_and_a_restart_loop_fails_the_run():
         health.update(Status(server_incarnation="d", weight_version=500, server_restarts=3), now=30)
 
 
-def test_a_learner_mode_size_the_node_cannot_hold_is_refused():
-    from aec_dist.config import Config, ConfigError
-    from aec_dist.run.launcher import check_learner_memory
+def test_slow_restarts_from_the_same_checkpoint_fail_the_run_and_so_does_the_restart_budget():
+    """A server killed at every periodic save (an OOM on a full node) restarts from the same
+    version every few minutes, never 5 in 300 s: 3 in a row from one version fail the run;
+    restarts that make progress between them only count against the total budget."""
+    health = ServerHealth(max_restarts=6)
+    health.update(Status(server_incarnation="a", weight_version=700), now=0)
+    for k, incarnation in enumerate("bc"):
+        assert health.update(Status(server_incarnation=incarnation, weight_version=500, restored_version=500,
+                                    server_restarts=k + 1), now=600 * (k + 1))
+    with pytest.raises(CrashLoop, match="restarted 3 times in a row from the checkpoint at version 500, making no "
+                                        "progress between"):
+        health.update(Status(server_incarnation="d", weight_version=500, restored_version=500, server_restarts=3),
+                      now=1800)
+    health = ServerHealth(max_restarts=4)
+    health.update(Status(server_incarnation="a", weight_version=0), now=0)
+    for k, incarnation in enumerate("bcd"):  # each from a newer checkpoint: progress
+        health.update(Status(server_incarnation=incarnation, weight_version=500 * (k + 1),
+                             restored_version=500 * (k + 1)), now=600 * (k + 1))
+    with pytest.raises(CrashLoop, match="restarted 4 times, its budget"):
+        health.update(Status(server_incarnation="e", weight_version=2000, restored_version=2000), now=3000)
 
-    config = Config(mode="learner")
-    check_learner_memory(config, 2, available_bytes=8 * 2**30)  # ~0.2 GB of mirrors: fine
-    with pytest.raises(ConfigError, match=r"keeps 9\.3 GiB of replay buffers .* more than half of its 8\.0 GiB"):
-        check_learner_memory(config, 100, available_bytes=8 * 2**30)
-    check_learner_memory(Config(), 100, available_bytes=8 * 2**30)  # gradients mode keeps no patches: not refused
+
+def test_a_size_the_servers_node_cannot_hold_is_refused_in_every_mode():
+    from aec_dist.config import Config, ConfigError
+    from aec_dist.run.launcher import check_memory, free_memory
+
+    check_memory(Config(mode="learner"), 2, available_bytes=8 * 2**30)  # ~0.2 GB of mirrors: fine
+    with pytest.raises(ConfigError, match=r"keeps 11\.6 GiB of replay buffers .* more than half of its 8\.0 GiB free "
+                                          r"memory: .*or --mode gradients"):
+        check_memory(Config(mode="learner"), 100, available_bytes=8 * 2**30)
+    check_memory(Config(), 100, available_bytes=16 * 2**30)  # gradients mode: 4.6 GiB of mirrors and copies
+    with pytest.raises(ConfigError, match=r"--buffer-size 100000 keeps 9\.2 GiB"):  # the review's crash loop
+        check_memory(Config(buffer_size=100_000), 2, available_bytes=8 * 2**30)
+    assert 0 < free_memory() < 2**50
 
 
 def test_a_resize_is_refused_until_the_run_trains():

@@ -1,0 +1,48 @@
+"""Checkpoints and their copy to --storage without Ray: the copy runs on its own thread (a hung
+storage never holds the log's writer), only the newest checkpoint waits to be copied, a stuck
+copy is said, and the last one is made (or its failure said) at close."""
+
+import threading
+import time
+
+import numpy as np
+import torch
+
+from aec_dist.config import Config
+from aec_dist.learner import checkpoint
+from aec_dist.learner.networks import AECNet
+from aec_dist.param_server.durability import Durability, Snapshot
+
+
+def test_a_hung_storage_holds_only_its_copy_and_the_newest_checkpoint_is_copied_last(tmp_path):
+    net = AECNet()
+    n = net.n_params
+    state = (np.zeros(n, np.float32), {"step": 0, "exp_avg": torch.zeros(n), "exp_avg_sq": torch.zeros(n)}, None)
+    config = Config(run_dir=str(tmp_path / "run"), storage=str(tmp_path / "store"), storage_sync_s=3600)
+    durability = Durability(config, "run-1", net.layout, lambda s: s, restored=False, version=0)
+    gate, copied = threading.Event(), []
+    upload = durability.storage.upload
+
+    def hung_upload(path, name=None, run_id=""):
+        version = checkpoint.load(path).version
+        if not copied:
+            copied.append(version)
+            gate.wait(30)  # the first copy hangs (an NFS server gone)
+        else:
+            copied.append(version)
+        upload(path, name, run_id)
+
+    durability.storage.upload = hung_upload
+    try:
+        started = time.monotonic()
+        for version in (1, 2, 3):  # each local save returns at once: the writer is never held by the copy
+            assert durability.save(Snapshot(version, {"episodes": version}, state))["version"] == version
+        assert time.monotonic() - started < 10
+        time.sleep(0.3)
+        assert copied == [1] and "has been stuck for" in durability.stuck(0.1)
+        gate.set()
+        assert durability.close() == ""
+        assert copied == [1, 3] and checkpoint.load(tmp_path / "store").version == 3  # 2 was replaced by 3
+        assert durability.info()["stored"] == str(tmp_path / "store") and durability.stuck(0.1) == ""
+    finally:
+        gate.set()
