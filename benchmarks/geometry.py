@@ -4,7 +4,7 @@
 
 Disparity (right minus left, fine images) against commanded vergence error at 0.5, 2
 and 5 m; image shift between consecutive frames against pan/tilt speed error; the
-residual at zero error. Shifts measured by sub-pixel Lucas-Kanade (tests/helpers.py).
+residual at zero error. Shifts measured by sub-pixel Lucas-Kanade (aec_dist/sim/measure.py).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from aec_dist.sim import BinocularHeadEnv
+from aec_dist.sim.measure import gray, measure_shift
 from benchmarks.common import write_result
-from tests.helpers import gray, measure_shift
 
 
 def run(stimuli: int = 5) -> dict:

@@ -76,7 +76,7 @@ def native_bf16() -> bool:
 
 def resolve_precision(precision: str, device: str = "cpu") -> str:
     """"auto" -> "bf16" on a CPU with native bf16 products (AMX or AVX512-BF16: there the
-    update is ~2x faster and learns the same, benchmarks/results/learning), else "fp32"
+    update is ~2x faster and learns the same, experiments/results/learning), else "fp32"
     (emulated bf16 is slower than fp32); on a CUDA device, "bf16" where it has bf16."""
     if precision != "auto":
         return precision

@@ -5,8 +5,8 @@ import pytest
 from aec_dist.config import Config
 from aec_dist.report.curves import first_staying_below
 from benchmarks.learner import update_gflop
-from benchmarks.learning import summarise
-from benchmarks.run_summary import compute_share, schedule_share, where_time_went
+from experiments.learning import summarise
+from experiments.run_summary import compute_share, schedule_share, where_time_went
 
 
 def test_update_flop_count_matches_spec():
@@ -60,7 +60,7 @@ def test_the_default_schedule_costs_fourteen_periodic_tests():
 
 
 def test_bursts_are_runs_of_blocks_above_twice_their_running_median():
-    from benchmarks.steady import BLOCK, bursts
+    from experiments.steady import BLOCK, bursts
 
     loss = [1.0] * (30 * BLOCK)
     loss[25 * BLOCK:27 * BLOCK] = [3.0] * (2 * BLOCK)  # two blocks at 3x: one burst
@@ -75,7 +75,7 @@ def test_the_noise_floor_of_a_many_stimulus_test():
     import numpy as np
 
     from aec_dist.learner.evaluation import PAPER_STARTS
-    from benchmarks.noise_floor import floor
+    from experiments.noise_floor import floor
 
     rng = np.random.default_rng(0)
     final = {j: np.abs(rng.normal(size=(16, 100))) * rng.uniform(0.5, 1.5, size=100) for j in ("pan", "tilt", "vergence")}
@@ -91,7 +91,7 @@ def test_the_noise_floor_of_a_many_stimulus_test():
 def test_test_to_test_sd_is_the_sd_of_consecutive_differences_in_the_window():
     import numpy as np
 
-    from benchmarks.noise_floor import test_to_test_sd
+    from experiments.noise_floor import test_to_test_sd
 
     pan = [1.0, 0.8, 0.9, 0.5, 0.7, 0.6]
     records = [{"step": 500 * (i + 1), "errors/test_pan": v, "errors/test_tilt": v, "errors/test_vergence": 2 * v}
@@ -106,7 +106,7 @@ def test_test_to_test_sd_is_the_sd_of_consecutive_differences_in_the_window():
 def test_per_stimulus_changes_separate_independent_flips_from_a_common_shift():
     import numpy as np
 
-    from benchmarks.steady import per_stimulus_changes
+    from experiments.steady import per_stimulus_changes
 
     rng = np.random.default_rng(0)
     base = rng.uniform(2, 3, size=(16, 20))  # errors far from 0: the absolute value changes nothing
@@ -121,14 +121,14 @@ def test_per_stimulus_changes_separate_independent_flips_from_a_common_shift():
 
 
 def test_episodes_per_second_leave_out_the_time_a_trial_was_stopped():
-    from benchmarks.steady import episodes_per_s
+    from experiments.steady import episodes_per_s
 
     times = [0.0, 2.0, 4.0, 6.0, 4000.0, 4002.0, 4004.0]  # stopped after the 4th episode, continued later
     assert episodes_per_s([{"time": t} for t in times]) == pytest.approx(0.5)
 
 
 def test_seeds_curves_are_pooled_at_the_points_they_all_tested():
-    from benchmarks.steady import pooled_curve
+    from experiments.steady import pooled_curve
 
     def trial(episodes, pan):
         return {"config": {"eval_every": 500}, "curve": {"episode": episodes},
@@ -142,7 +142,7 @@ def test_seeds_curves_are_pooled_at_the_points_they_all_tested():
 
 
 def test_a_bursts_lead_up_is_compared_with_the_episodes_just_before_it_not_the_whole_run():
-    from benchmarks.steady import BEFORE, REFERENCE, diagnose
+    from experiments.steady import BEFORE, REFERENCE, diagnose
 
     # early episodes slip far, late ones little and evenly: the lead-up to a late burst is
     # ordinary for its stage (against the whole run's mean it would look calm)
@@ -153,7 +153,7 @@ def test_a_bursts_lead_up_is_compared_with_the_episodes_just_before_it_not_the_w
 
 
 def test_rises_are_windows_above_the_episodes_before_them():
-    from benchmarks.steady import BEFORE, REFERENCE, rises
+    from experiments.steady import BEFORE, REFERENCE, rises
 
     applied = [{"step": s, "grads/ae_magno_norm": 2.0 if 3001 <= s < 3001 + BEFORE else 1.0} for s in range(1, 5001)]
     found = rises(applied, above=1.5)
@@ -162,7 +162,7 @@ def test_rises_are_windows_above_the_episodes_before_them():
 
 
 def test_an_arm_trained_on_other_stimuli_shows_its_test_on_the_built_in_set_beside():
-    from benchmarks.steady import arm_summary, table
+    from experiments.steady import arm_summary, table
 
     def trial(seed, own, builtin):
         joints = lambda v: {j: v for j in ("pan", "tilt", "vergence")}  # noqa: E731

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from aec_dist.sim.head import HeadState
+from aec_dist.sim.measure import gray, measure_shift
 from aec_dist.sim.scene import Scene
-from tests.helpers import gray, measure_shift
 
 FINE_L, FINE_R = slice(6, 9), slice(9, 12)  # parvo channels of the magno stack
 PREV_L, CUR_L, CUR_R, PREV_R = slice(0, 3), slice(6, 9), slice(9, 12), slice(3, 6)

@@ -1,4 +1,5 @@
-"""Measuring instruments for tests: sub-pixel image shifts."""
+"""Measuring what the eyes see: sub-pixel image shifts (the geometry benchmark and tests measure the
+simulator with them)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
-"""Summarise a distributed run (a launch's run directory) like benchmarks.learning does a
+"""Summarise a distributed run (a launch's run directory) like experiments.learning does a
 single-process one, and compare the two.
 
-    python -m benchmarks.run_summary RUN_DIR [--baseline benchmarks/results/learning/single-new-s1.json]
+    python -m experiments.run_summary RUN_DIR [--baseline experiments/results/learning/single-new-s1.json]
 
-Writes benchmarks/results/learning/dist-<name>.json: the test-error curve, when each
+Writes experiments/results/learning/dist-<name>.json: the test-error curve, when each
 joint first gets and stays below 1 (episodes and wall time), updates/s, staleness mean
 and max, where a worker cycle's time went in the run (medians of the workers' own
 `perf/...` records, which include waiting for a core), the evaluations' share of the
@@ -25,7 +25,7 @@ from aec_dist.interfaces import DropReason
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.head import JOINTS
 from benchmarks.common import machine
-from benchmarks.learning import OUT, summarise
+from experiments.learning import OUT, summarise
 
 CYCLE_PARTS = {"simulator": "perf/sim_s", "acting": "perf/act_s", "gradient": "perf/gradient_s",
                "weight fetch": "perf/fetch_s", "reply wait": "perf/reply_wait_s",

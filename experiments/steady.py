@@ -1,6 +1,6 @@
 """The steadiness arms (issue 27): each arm a sweep of seeds, compared on one table and figure.
 
-    python -m benchmarks.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out benchmarks/results/steady]
+    python -m experiments.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out experiments/results/steady]
                                 [--window 3000 5000] [--keep]
 
 An arm is a `python -m aec_dist.sweep` directory (3 seeds x 5 000 episodes of one setting,
@@ -36,8 +36,8 @@ from aec_dist.learner.evaluation import bootstrap_interval
 from aec_dist.logs import read_jsonl
 from aec_dist.report.sweep import TRIAL_FILE
 from aec_dist.sim.head import JOINTS
-from benchmarks.common import RESULTS
-from benchmarks.noise_floor import test_to_test_sd
+from experiments.common import RESULTS
+from experiments.noise_floor import test_to_test_sd
 
 OUT = RESULTS / "steady"
 BLOCK = 50

@@ -1,6 +1,6 @@
 """The test's own noise floor: one frozen checkpoint tested on many stimuli.
 
-    python -m benchmarks.noise_floor CHECKPOINT_OR_RUN_DIR [--stimuli 100] [--subset 20]
+    python -m experiments.noise_floor CHECKPOINT_OR_RUN_DIR [--stimuli 100] [--subset 20]
                                      [--weights tested|raw] [--window 3000 5000] [--from-log]
 
 Tests the checkpoint's weights (the tested policy's: averaged with --ema-decay, unless
@@ -13,7 +13,7 @@ by resampling stimuli:
 and, beside them, the run's own test-to-test spread (the sd of consecutive differences of
 the periodic test over the --window of episodes, from the run directory's log): the
 weights moving between tests, on the test's fixed stimuli. Writes
-benchmarks/results/noise_floor.json. The test takes ~11 min for 100 stimuli on a slow
+experiments/results/noise_floor.json. The test takes ~11 min for 100 stimuli on a slow
 2-core machine (one core). With --from-log (a run directory) the run's own last large
 test in tests.jsonl (the same weights, stimuli and starts) is read instead of testing again.
 """
@@ -32,7 +32,7 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
-from benchmarks.common import write_result
+from experiments.common import write_result
 
 RESAMPLES = 4000
 

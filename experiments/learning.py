@@ -1,11 +1,11 @@
 """Learning benchmark: train from scratch with the single-process trainer, record the
 SPEC §9 test error over episodes, and when each joint gets (and stays) below 1.
 
-    python -m benchmarks.learning --reward new --seed 1 --episodes 10000 --torch-threads 2
-    python -m benchmarks.learning --compare benchmarks/results/learning/*.json [--out NAME.png]
-    python -m benchmarks.learning --from-log runs/bench-single-old-s1   # a run stopped early
+    python -m experiments.learning --reward new --seed 1 --episodes 10000 --torch-threads 2
+    python -m experiments.learning --compare experiments/results/learning/*.json [--out NAME.png]
+    python -m experiments.learning --from-log runs/bench-single-old-s1   # a run stopped early
 
-Writes benchmarks/results/learning/<tag>-<reward>-s<seed>.json (the curves, downsampled
+Writes experiments/results/learning/<tag>-<reward>-s<seed>.json (the curves, downsampled
 training numbers, wall time, updates/s); the full per-episode log goes to
 runs/bench-<tag>-<reward>-s<seed>/metrics.jsonl. --compare prints a table of several
 runs (e.g. reward "new" against "old" on the same seeds) and draws their curves.
@@ -27,7 +27,7 @@ from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import JsonlLogger, read_jsonl
 from aec_dist.report.curves import episodes_to_subpixel
 from aec_dist.sim.head import JOINTS
-from benchmarks.common import RESULTS, machine
+from experiments.common import RESULTS, machine
 
 OUT = RESULTS / "learning"
 
@@ -50,7 +50,7 @@ def summarise(log: Path) -> dict:
 
 
 def train(argv: list[str]) -> None:
-    parser = build_parser("python -m benchmarks.learning", "train and record the test-error curve",
+    parser = build_parser("python -m experiments.learning", "train and record the test-error curve",
                           fields=["seed", "episodes", "reward", "precision", "torch_threads", "eval_every",
                                   "stimuli"])
     parser.add_argument("--tag", default="single", help="name prefix of the result files")

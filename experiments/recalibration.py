@@ -1,6 +1,6 @@
 """Self-calibration under perturbation (issue 16): break a trained head, measure recovery.
 
-    python -m benchmarks.recalibration --checkpoints RUN_A RUN_B [--episodes-after 1500]
+    python -m experiments.recalibration --checkpoints RUN_A RUN_B [--episodes-after 1500]
                                        [--eval-every 250] [--only NAME ...]
                                        [--lr-schedule constant|cosine|linear] [--out DIR]
 
@@ -20,7 +20,7 @@ from the checkpoint's updates, so past --lr-decay-episodes it learns at --lr-fin
 
 Writes {NAME}-s{SEED}.json per run, summary.json and recovery.png (test error per joint
 against episodes since the change: learning, with the frozen and the before levels as
-lines) into --out (default benchmarks/results/recalibration/).
+lines) into --out (default experiments/results/recalibration/).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import numpy as np
 from aec_dist.config import Config
 from aec_dist.report.curves import recovery
 from aec_dist.sim.head import JOINTS
-from benchmarks.common import RESULTS, machine
+from experiments.common import RESULTS, machine
 
 OUT = RESULTS / "recalibration"
 PERTURBATIONS = {
