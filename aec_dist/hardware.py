@@ -37,7 +37,7 @@ def machine() -> dict:
     (they differ under AEC_NATIVE_BF16=0), and the versions that matter."""
     import torch
 
-    from aec_dist.learner.update import cpu_has_native_bf16, resolve_precision
+    from aec_dist.learner.precision import cpu_has_native_bf16, resolve_precision
 
     info = {"cpu": cpu_model(), "cores": os.cpu_count(), "cpu_native_bf16": cpu_has_native_bf16(),
             "native_bf16": resolve_precision("auto") == "bf16", "python": platform.python_version(),

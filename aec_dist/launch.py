@@ -32,7 +32,7 @@ from typing import Any
 
 from aec_dist.config import Config, ConfigError, build_parser, typed_values
 from aec_dist.learner import checkpoint
-from aec_dist.learner.update import NATIVE_BF16_ENV, PrecisionError, resolve_precision
+from aec_dist.learner.precision import NATIVE_BF16_ENV, PrecisionError, resolve_precision
 from aec_dist.param_server.policy import check_staleness_bound, staleness_warning
 from aec_dist.run import resume
 from aec_dist.run.console import Console

@@ -36,7 +36,7 @@ from aec_dist.config import Config, ConfigError, build_parser, config_from_args,
 from aec_dist.hardware import machine
 from aec_dist.interfaces import Status
 from aec_dist.learner.checkpoint import CheckpointError
-from aec_dist.learner.update import PrecisionError
+from aec_dist.learner.precision import PrecisionError
 from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, table, write_summary
 from aec_dist.run.console import Console
 from aec_dist.run.driver import RunFailed, grpc_host, serve_status, train

@@ -31,8 +31,9 @@ from aec_dist.config import Config
 from aec_dist.interfaces import Push
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
+from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import compute_gradients, resolve_precision
+from aec_dist.learner.update import compute_gradients
 from aec_dist.sim import BinocularHeadEnv
 from benchmarks.common import timed, write_result
 from benchmarks.learner import BATCH, gemm_peak, update_gflop

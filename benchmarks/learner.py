@@ -27,8 +27,10 @@ import torch
 from aec_dist.config import Config
 from aec_dist.learner.agent import Agent, play_episode
 from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
+from aec_dist.learner.optimiser import Adam
+from aec_dist.learner.precision import COMPUTE_DTYPE, native_bf16, resolve_precision
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import COMPUTE_DTYPE, Adam, compute_gradients, native_bf16, resolve_precision
+from aec_dist.learner.update import compute_gradients
 from aec_dist.sim.env import BinocularHeadEnv
 from benchmarks.common import write_result
 

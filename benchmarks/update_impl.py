@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import autograd_gradients, compute_gradients, native_bf16, whole_loss
+from aec_dist.learner.precision import native_bf16
+from aec_dist.learner.update import autograd_gradients, compute_gradients, whole_loss
 from benchmarks.common import write_result
 from benchmarks.learner import BATCH, batch_of
 

@@ -22,8 +22,8 @@ import numpy as np
 
 from aec_dist.config import Config, build_parser, config_from_args
 from aec_dist.interfaces import CURVE_BLOCK
+from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.trainer import Trainer
-from aec_dist.learner.update import resolve_precision
 from aec_dist.logs import JsonlLogger, read_jsonl
 from aec_dist.report.curves import episodes_to_subpixel
 from aec_dist.sim.head import JOINTS

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from aec_dist.learner.update import GRID, PATCH_COLUMNS, pixel_patches
+from aec_dist.learner.networks import GRID
+from aec_dist.learner.patches import PATCH_COLUMNS, pixel_patches
 from aec_dist.sim.retina import SIDE
 
 

@@ -20,8 +20,9 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.evaluation import EVAL_FRAME_CACHE, labelled, split_first, test_error, test_record
 from aec_dist.learner.networks import init_weights
+from aec_dist.learner.optimiser import Adam, Polyak, lr_factor_at
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor_at
+from aec_dist.learner.update import compute_gradients
 from aec_dist.logs import Logger
 from aec_dist.sim.env import BinocularHeadEnv, generator
 from aec_dist.sim.head import JOINTS

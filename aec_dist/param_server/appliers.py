@@ -24,7 +24,9 @@ import ray
 from aec_dist.config import Config
 from aec_dist.interfaces import DropReason, Push
 from aec_dist.learner.networks import AECNet, Weights
-from aec_dist.learner.update import Adam, Polyak, compute_gradients, lr_factor_at, resolve_precision
+from aec_dist.learner.optimiser import Adam, Polyak, lr_factor_at
+from aec_dist.learner.precision import resolve_precision
+from aec_dist.learner.update import compute_gradients
 from aec_dist.param_server import policy
 from aec_dist.param_server.mirrors import Mirrors
 from aec_dist.param_server.shard import create_shards, gather_state, shard_spans

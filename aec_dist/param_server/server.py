@@ -47,7 +47,7 @@ from aec_dist.interfaces import (
 )
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, init_weights
-from aec_dist.learner.update import Adam, lr_factor_at
+from aec_dist.learner.optimiser import Adam, lr_factor_at
 from aec_dist.param_server import appliers
 from aec_dist.param_server.durability import Durability, Snapshot
 from aec_dist.param_server.mirrors import Mirrors

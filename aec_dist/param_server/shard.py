@@ -24,7 +24,7 @@ import ray
 
 from aec_dist.config import Config
 from aec_dist.learner.networks import AECNet
-from aec_dist.learner.update import Adam, Polyak, lr_factor_at
+from aec_dist.learner.optimiser import Adam, Polyak, lr_factor_at
 from aec_dist.param_server.wire import decode_gradient
 
 

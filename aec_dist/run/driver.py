@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 from aec_dist.config import Config
+from aec_dist.learner.fused import resolve_update_impl
 from aec_dist.learner.networks import AECNet
-from aec_dist.learner.update import resolve_precision, resolve_update_impl
+from aec_dist.learner.precision import resolve_precision
 from aec_dist.run.console import Console
 from aec_dist.run.launcher import Launcher
 from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, is_loopback

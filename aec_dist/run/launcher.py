@@ -14,7 +14,7 @@ from typing import Any
 
 from aec_dist.config import MAX_WORKERS, Config, ConfigError, worker_cpus
 from aec_dist.interfaces import Status
-from aec_dist.learner.update import resolve_precision
+from aec_dist.learner.precision import resolve_precision
 from aec_dist.param_server.mirrors import mirror_bytes
 from aec_dist.param_server.policy import check_staleness_bound, staleness_bound, staleness_warning
 from aec_dist.run.evaluations import Evaluations

@@ -12,7 +12,7 @@ import pytest
 import ray
 
 from aec_dist.learner import checkpoint
-from aec_dist.learner.update import resolve_precision
+from aec_dist.learner.precision import resolve_precision
 from aec_dist.logs import read_jsonl
 from tests.ray_helpers import Output, attached_cluster, start_launch, tiny, wait_for
 

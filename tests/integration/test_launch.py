@@ -9,8 +9,8 @@ import pytest
 from aec_dist.config import Config
 from aec_dist.launch import LaunchError, with_learner_device
 from aec_dist.learner import checkpoint
+from aec_dist.learner.optimiser import lr_factor_at
 from aec_dist.learner.trainer import Trainer
-from aec_dist.learner.update import lr_factor_at
 from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
 from tests.ray_helpers import launch, tiny

@@ -8,7 +8,7 @@ from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.checkpoint import Checkpoint, CheckpointError
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import Adam
+from aec_dist.learner.optimiser import Adam
 
 
 @pytest.fixture()

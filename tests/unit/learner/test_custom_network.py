@@ -8,9 +8,11 @@ import torch
 from torch import nn
 
 from aec_dist.learner.agent import Agent, play_episode
+from aec_dist.learner.fused import resolve_update_impl, supports_fused
 from aec_dist.learner.networks import CHANNELS, CODE, HIDDEN, AECNet, PatchAutoencoder, spec_autoencoder
+from aec_dist.learner.optimiser import Adam
 from aec_dist.learner.replay import ReplayBuffer
-from aec_dist.learner.update import Adam, compute_gradients, resolve_update_impl, supports_fused
+from aec_dist.learner.update import compute_gradients
 
 
 class DeeperAutoencoder(PatchAutoencoder):

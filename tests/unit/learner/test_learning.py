@@ -8,7 +8,8 @@ import torch
 from aec_dist.learner.agent import Agent, reward
 from aec_dist.learner.evaluation import controlled_error_set
 from aec_dist.learner.networks import init_weights
-from aec_dist.learner.update import Adam, compute_gradients
+from aec_dist.learner.optimiser import Adam
+from aec_dist.learner.update import compute_gradients
 
 ERRORS = (-6.0, -3.0, -1.0, 0.0, 1.0, 3.0, 6.0)
 N_STIMULI = 5
