@@ -201,7 +201,7 @@ class TestErrors:
     @classmethod
     def from_record(cls, record: dict | None, prefix: str = "test") -> TestErrors:
         """A test's record of the log (prefix "large_test" for a large one); records written
-        before issue 27 have the means only."""
+        before 2026-12-18 have the means only."""
         if not record:
             return cls()
         joints = ("pan", "tilt", "vergence")

@@ -1,4 +1,4 @@
-"""Load test of the real parameter server at scale (issue 14).
+"""Load test of the real parameter server at scale.
 
     python -m benchmarks.scale [--workers 4,8,16,32,64] [--cycle-s 0.16] [--seconds 20]
                                [--servers background,inline,sharded] [--shards 3] [--wire fp32,bf16]

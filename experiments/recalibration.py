@@ -1,4 +1,4 @@
-"""Self-calibration under perturbation (issue 16): break a trained head, measure recovery.
+"""Self-calibration under perturbation: break a trained head, measure recovery.
 
     python -m experiments.recalibration --checkpoints RUN_A RUN_B [--episodes-after 1500]
                                        [--eval-every 250] [--only NAME ...]

@@ -1,4 +1,4 @@
-"""The steadiness arms (issue 27): each arm a sweep of seeds, compared on one table and figure.
+"""The steadiness arms: each arm a sweep of seeds, compared on one table and figure.
 
     python -m experiments.steady ARM_SWEEP_DIR [ARM_SWEEP_DIR ...] [--out experiments/results/steady]
                                 [--window 3000 5000] [--keep]

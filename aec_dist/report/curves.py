@@ -46,7 +46,7 @@ def training_curves(run_dirs: list[Path]) -> dict:
         for j in JOINTS:
             curve[f"train_{j}"] = [float(np.mean([r[f"errors/train_{j}"] for r in b])) for b in blocks]
             curve[f"test_{j}"] = [r[f"errors/test_{j}"] for r in tests]
-            # the 90 % interval over stimuli (records before issue 27 have the mean only), the raw weights
+            # the 90 % interval over stimuli (records before 2026-12-18 have the mean only), the raw weights
             # beside averaged ones, and the large tests
             for key, name in ((f"test_{j}_ci_lo", f"errors/test_{j}_ci_lo"), (f"test_{j}_ci_hi", f"errors/test_{j}_ci_hi"),
                               (f"test_raw_{j}", f"errors/test_raw_{j}")):
