@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="stimuli of the test (default: the run's large test, eval_large_stimuli, 100)")
     parser.add_argument("--weights", choices=["tested", "raw"], default="tested",
                         help="the tested policy's weights (averaged where the run kept them) or the raw ones")
+    parser.add_argument("--no-animations", action="store_true",
+                        help="leave out the behaviour GIFs (a third of the report's time on few stimuli)")
     args = parser.parse_args(argv)
     try:
         ckpt = checkpoint.load(args.source, expected_layout=AECNet().layout)
@@ -76,8 +78,9 @@ def main(argv: list[str] | None = None) -> int:
                        ("claims", claims(results))]:
         (out / f"{name}.json").write_text(json.dumps(data) + "\n")
     figures = draw(results, curves, out)
-    print("animations", flush=True)
-    figures.update(animate(config, weights, out))
+    if not args.no_animations:
+        print("animations", flush=True)
+        figures.update(animate(config, weights, out))
     write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}, {kind} weights")
     t = results["test_error"]
     print("test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS))

@@ -150,7 +150,8 @@ def run_trial(params: dict) -> None:
         result = _train(cfg, ray.util.get_current_placement_group(), continuation)
         # (a sweep made before --cross-test-stimuli, restored with its stored space, tests as many as its large test)
         cross_n = params.get("cross_test_stimuli", cfg.eval_large_stimuli)
-        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"], cross_n), machine=machine())
+        result.update(protocol(cfg, params["protocol_stimuli"], params["cross_stimuli"], cross_n,
+                               final_test=result.get("final_test")), machine=machine())
         done_file.write_text(json.dumps(result) + "\n")
     finally:
         lock.release()
@@ -201,21 +202,25 @@ def slim_test(test: dict) -> dict:
     return out
 
 
-def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli: int) -> dict:
+def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli: int,
+             final_test: dict | None = None) -> dict:
     """The paper's claims on the trial's final weights (the tested policy's: averaged with
-    --ema-decay; n_stimuli 0: none), and the large test on another stimulus set
-    (generalisation) if one is given; on the nominal head, as aec_dist.evaluate."""
+    --ema-decay; n_stimuli 0: none; the test's numbers from the trial's final large test,
+    not made again), the protocol's sets as the figures draw them, and the test on other
+    stimulus sets (generalisation) if given; on the nominal head, as aec_dist.evaluate."""
     from aec_dist.learner import checkpoint, evaluation
     from aec_dist.learner.agent import Agent
-    from aec_dist.report.protocol import claims, run_protocol
+    from aec_dist.report.protocol import claims, run_protocol, summaries
     from aec_dist.sim.env import BinocularHeadEnv
 
     ckpt = checkpoint.load(cfg.run_dir)
-    weights, _ = ckpt.tested_weights()
+    weights, kind = ckpt.tested_weights()
     config = cfg.replace(tensorboard=False)
     out: dict = {"protocol_stimuli": n_stimuli}
     if n_stimuli:
-        out["claims"] = claims(run_protocol(config, weights, n_stimuli))
+        results = run_protocol(config, weights, n_stimuli, test=final_test if final_test and "stats" in final_test
+                               and final_test.get("weights") == kind else None)
+        out["claims"], out["sets"] = claims(results), summaries(results)
     tests = []
     for other in cross_sets(cross_stimuli):
         env = BinocularHeadEnv(config.replace(stimuli="" if other == BUILTIN else other))

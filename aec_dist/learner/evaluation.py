@@ -161,6 +161,7 @@ def _result(runs: dict, starts: tuple[float, ...], n_stimuli: int, distance: flo
         result["stats"][joint] = summarise(final, tuple(starts))
         # the paper's "errors of 4 removed in one or two iterations", from the same runs
         result["stats"][joint]["by_iteration"] = {
+            "mean_abs": trajectories.mean(axis=(0, 1)).tolist(),  # the paper's behaviour statistic
             "within_1": (trajectories < 1).mean(axis=(0, 1)).tolist(),
             "from_4_within_1": (trajectories[fours] < 1).mean(axis=(0, 1)).tolist() if fours else []}
         result[joint] = result["stats"][joint]["mean"]

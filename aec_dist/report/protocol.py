@@ -27,17 +27,20 @@ class Progress:
             print(f"  {self.what}: {done}/{total} ({now - self.start:.0f} s)", flush=True)
 
 
-def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimuli: int | None = None) -> dict:
+def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimuli: int | None = None,
+                 test: dict | None = None) -> dict:
     """All of SPEC §9 for these weights, and the controlled-error set of random weights:
-    the test on test_stimuli stimuli (default: the large test's, config.eval_large_stimuli),
-    the controlled-error and behaviour sets on n_stimuli."""
+    the test on test_stimuli stimuli (default: the large test's, config.eval_large_stimuli;
+    or `test`, the same weights' test made already: a run's final large test), the
+    controlled-error and behaviour sets on n_stimuli."""
     env = BinocularHeadEnv(config)
     agent = Agent.from_weights(weights)
     d = config.eval_distance
     try:
-        print("test error", flush=True)
-        test = evaluation.test_error(env, agent, n_stimuli=test_stimuli or config.eval_large_stimuli, distance=d,
-                                     progress=Progress("test error"))
+        if test is None:
+            print("test error", flush=True)
+            test = evaluation.test_error(env, agent, n_stimuli=test_stimuli or config.eval_large_stimuli, distance=d,
+                                         progress=Progress("test error"))
         print("controlled-error set", flush=True)
         controlled = evaluation.controlled_error_set(env, agent, n_stimuli=n_stimuli, distance=d,
                                                      progress=Progress("controlled errors"))
@@ -97,9 +100,32 @@ def claims(results: dict) -> dict:
                       "within_1_after_2": float((np.abs(runs[:, :, 2]) < 1).mean()),
                       "from_4_within_1_after_1": float((np.abs(fours[:, :, 1]) < 1).mean()),
                       "from_4_within_1_after_2": float((np.abs(fours[:, :, 2]) < 1).mean())}
+        nonzero_starts = np.array(results["behaviour"]["starts"]) != 0  # the test's 16 starts
+        out[joint].update(mean_abs_after_1=float(np.abs(runs[nonzero_starts][:, :, 1]).mean()),
+                          mean_abs_after_2=float(np.abs(runs[nonzero_starts][:, :, 2]).mean()))
         stats = results.get("test_error", {}).get("stats", {}).get(joint)
         if stats and "by_iteration" in stats:
+            by = stats["by_iteration"]
             out[joint].update(test_error=stats["mean"], test_ci_lo=stats["ci_lo"], test_ci_hi=stats["ci_hi"],
-                              test_from_4_within_1_after_1=stats["by_iteration"]["from_4_within_1"][1],
-                              test_from_4_within_1_after_2=stats["by_iteration"]["from_4_within_1"][2])
+                              test_from_4_within_1_after_1=by["from_4_within_1"][1],
+                              test_from_4_within_1_after_2=by["from_4_within_1"][2])
+            if "mean_abs" in by:  # (tests before 2026-12-22 kept no mean per iteration)
+                out[joint].update(test_mean_abs_after_1=by["mean_abs"][1], test_mean_abs_after_2=by["mean_abs"][2])
+    return out
+
+
+def summaries(results: dict) -> dict:
+    """run_protocol's sets as the paper's figures draw them, small enough for a result file:
+    per joint, the behaviour set's mean and sd of |error| over stimuli per start and
+    iteration, and the controlled-error set's mean reconstruction error over stimuli per
+    error, trained and random weights."""
+    behaviour, controlled, random = results["behaviour"], results["controlled"], results["random_controlled"]
+    out: dict = {"behaviour": {"starts": behaviour["starts"], "iterations": behaviour["iterations"],
+                               "n_stimuli": behaviour["n_stimuli"]},
+                 "controlled": {"errors": controlled["errors"], "n_stimuli": controlled["n_stimuli"]}}
+    for joint in JOINTS:
+        runs = np.abs(np.array(behaviour["trajectories"][joint]))  # (starts, stimuli, iterations + 1)
+        out["behaviour"][joint] = {"mean": runs.mean(axis=1).tolist(), "sd": runs.std(axis=1).tolist()}
+        out["controlled"][joint] = {"trained": np.mean(controlled[joint]["recon"], axis=0).tolist(),
+                                    "random": np.mean(random[joint]["recon"], axis=0).tolist()}
     return out

@@ -5,10 +5,16 @@ inner loop of whoever edits the networks, the update or the simulator."""
 import pytest
 
 
+@pytest.hookimpl(trylast=True)  # after any reordering plugin (pytest-randomly)
 def pytest_collection_modifyitems(config, items):
-    for item in items:
-        if "integration" in item.path.parts:
-            item.add_marker(pytest.mark.ray)
+    """A test marked `last` ends its module's shared run: it goes after the module's others,
+    whatever order they run in. (tests/conftest.py marks these tests `ray`.)"""
+    last = [i for i in items if i.get_closest_marker("last")]
+    for item in last:
+        items.remove(item)
+    for item in last:  # after the last item of its module
+        where = max((k for k, other in enumerate(items) if other.path == item.path), default=len(items) - 1)
+        items.insert(where + 1, item)
 
 
 @pytest.fixture(scope="session", autouse=True)

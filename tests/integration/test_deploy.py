@@ -107,6 +107,7 @@ def cluster():
     c.stop()
 
 
+@pytest.mark.slow
 def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
     api = f"http://127.0.0.1:{cluster.dashboard_port}"
     run_dir = tmp_path / "run"
@@ -133,6 +134,7 @@ def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
     assert (run_dir / "checkpoint.pt").is_file()
 
 
+@pytest.mark.slow
 def test_two_nodes_then_one(cluster, tmp_path):
     """Workers spread over a head and a second node; the second node dies; training goes
     on (the lost worker is reported, then rescheduled on the head's free CPU)."""

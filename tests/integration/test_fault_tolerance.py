@@ -6,7 +6,6 @@ import json
 import os
 import re
 import signal
-import time
 
 import pytest
 import ray
@@ -15,6 +14,8 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.logs import read_jsonl
 from tests.ray_helpers import Output, attached_cluster, start_launch, tiny, wait_for
+
+pytestmark = pytest.mark.slow  # real kills on a cluster, in both modes
 
 
 @pytest.fixture(scope="module")
@@ -86,27 +87,28 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
     # Every worker had an episode in flight on the old incarnation's weights: dropped, not applied.
     assert carried_on.updates_dropped["restart"] >= 1 and run["proc"].poll() is None
     assert set(carried_on.workers) == {0, 1}  # both workers pushed to the new incarnation
-    # Ray's restart record counts the server's restart; the workers told it theirs.
-    assert carried_on.workers[0].restarts == 1 and carried_on.workers[1].restarts == 0
+    # Ray's restart record counts the server's restart; the workers told it theirs (as before the kill,
+    # whatever this module's other tests did to them)
+    assert [carried_on.workers[i].restarts for i in (0, 1)] == [before.workers[i].restarts for i in (0, 1)]
     assert carried_on.server_node_id == before.server_node_id  # pinned to the launcher's node
     # the restarted learner computes where the first one did (no GPU here: the CPU)
     assert carried_on.learner_device == before.learner_device
     # what the detection gives on this CPU (fp32 where bf16 is not native, or with AEC_NATIVE_BF16=0)
     assert before.learner_device == ("" if before.mode == "gradients" else f"cpu {resolve_precision('auto')}")
     # one line of the run's own says it, with what it cost; Ray's raw paragraph about the death does not
-    line = (rf"^parameter server restarted \(restart 1, pid {after.server_pid}\) from the checkpoint at version "
+    line = (rf"^parameter server restarted \(restart {after.server_restarts}, pid {after.server_pid}\) from the "
+            rf"checkpoint at version "
             rf"{after.weight_version}: \d+ updates lost since, \d+ pushes dropped \(computed on the lost weights\)$")
     wait_for(lambda: re.search(line, run["output"].text(), re.M), 30, what="the launch's line for the restart")
     assert "A worker died or was killed" not in run["output"].text()
 
 
+@pytest.mark.last  # it ends the module's run
 def test_sigint_checkpoints_and_exits_cleanly(run):
     last = status(run)
-    start = time.time()
     run["proc"].send_signal(signal.SIGINT)
-    out = run["output"].wait(timeout=60)
+    out = run["output"].wait(timeout=300)  # (a hang guard: no wall-clock limit a loaded machine can miss)
     assert run["proc"].returncode == 0, out
-    assert time.time() - start < 45
     assert "stopped by SIGINT" in out
     ckpt = checkpoint.load(run["cwd"] / "run")
     assert ckpt.version >= last.weight_version and ckpt.run_id == run["run_id"]

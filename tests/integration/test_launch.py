@@ -122,20 +122,7 @@ def test_a_run_the_cluster_cannot_hold_is_a_clear_error(tmp_path, flags, code, m
         assert out.stderr.count("error:") == 1 and not (tmp_path / "run" / "grpc_token").exists()
 
 
-def test_resume_continues_versions_and_counters(tmp_path):
-    first = launch(["--workers", "1", "--episodes", "6", "--eval-every", "0", "--run-dir", "a", *tiny()], cwd=tmp_path)
-    assert first.returncode == 0, first.stderr
-    # a run dir that holds a checkpoint is not silently overwritten
-    again = launch(["--workers", "1", "--episodes", "6", "--run-dir", "a", *tiny()], cwd=tmp_path, timeout=60)
-    assert again.returncode == 2 and "--resume a" in again.stderr
-    second = launch(["--workers", "1", "--episodes", "10", "--eval-every", "0", "--run-dir", "b", "--resume", "a",
-                     *tiny()], cwd=tmp_path)
-    assert second.returncode == 0, second.stderr
-    assert "resumed from" in second.stdout
-    b = checkpoint.load(tmp_path / "b")
-    assert b.version == 10 and b.counters["episodes"] == 10 and b.adam["step"] == 10
-
-
+@pytest.mark.slow
 def test_a_learner_mode_run_learns(tmp_path):
     """Workers push episodes, the learner computes every update (real batches of 200):
     within 200 episodes the losses fall and the test error falls below that of the run's

@@ -12,6 +12,7 @@ import signal
 import cv2
 import grpc
 import numpy as np
+import pytest
 from skimage import data
 
 from aec_dist.learner import checkpoint
@@ -19,6 +20,8 @@ from aec_dist.logs import read_jsonl
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import descendants, grpc_address, grpc_status, launch, start_launch, tiny, wait_for
+
+pytestmark = pytest.mark.slow  # real kills and recoveries, a launch each: .ci/run's second step
 
 
 def applied_steps(run_dir):

@@ -16,6 +16,8 @@ from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import attached_cluster, grpc_address, grpc_status, start_launch, tiny, wait_for
 
+pytestmark = pytest.mark.slow  # a cluster, a run, workers added and removed
+
 
 @pytest.fixture(scope="module")
 def cluster():

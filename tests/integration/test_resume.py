@@ -82,7 +82,9 @@ def test_a_continuation_without_flags_keeps_the_stored_definition(first, continu
     for config in (now, {k: v for k, v in continued["served"].items()}):
         assert (str(config["seed"]), config["reward"], str(config["ema_decay"])) == ("3", "old", "0.9")
         assert (config["lr_schedule"], config["stimuli"]) == ("constant", images)
-    assert checkpoint.load(first / "b").config.lr_schedule == "constant"
+    b = checkpoint.load(first / "b")
+    assert b.config.lr_schedule == "constant"
+    assert b.version == 14 == b.counters["episodes"] and b.adam["step"] == 14  # versions, counters and Adam go on
     assert "resumed from" in continued["b"] and "continue: python -m aec_dist.launch --resume" in continued["b"]
 
 

@@ -262,7 +262,8 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
 def test_staleness_buckets_read_by_a_client_that_is_not_python(run):
     node = shutil.which("node")
     if node is None:
-        pytest.skip("Node.js is not installed: the non-Python client cannot run")
+        pytest.skip("Node.js is not installed: the non-Python client cannot run (install node, e.g. apt-get install "
+                    "nodejs, and run this module again)")
     status = wait_for(lambda: (st := run["stub"].GetStatus(pb.GetStatusRequest())).staleness.buckets and st, 60,
                       what="applied gradients")
     out = subprocess.run([node, str(Path(__file__).resolve().parents[1] / "clients" / "staleness_buckets.js")],
@@ -273,6 +274,7 @@ def test_staleness_buckets_read_by_a_client_that_is_not_python(run):
     assert [b["staleness"] for b in buckets] == sorted(b["staleness"] for b in buckets)
 
 
+@pytest.mark.last  # it ends the module's run
 def test_stop_run_ends_the_run_cleanly(run):
     response = run["stub"].StopRun(pb.StopRunRequest(reason="test over"), metadata=auth(run["token"]))
     assert response.accepted

@@ -52,6 +52,7 @@ def test_files_round_trip_through_a_local_storage_folder(tmp_path):
     assert (tmp_path / "back" / "checkpoint.pt").read_bytes() == b"x" * 10
 
 
+@pytest.mark.slow
 def test_a_run_survives_the_loss_of_its_disk(tmp_path, s3_uri):
     first = launch(["--workers", "2", "--episodes", "30", "--eval-every", "0", "--checkpoint-every", "10",
                     "--storage", s3_uri, "--storage-sync-s", "1", "--run-dir", "a", *tiny()], cwd=tmp_path)
@@ -102,6 +103,7 @@ def test_a_storage_inside_the_run_directory_is_refused(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_a_storage_holding_another_run_is_refused_then_taken_only_by_that_runs_continuation(tmp_path, capsys):
     from aec_dist import launch as cli
 
@@ -123,6 +125,7 @@ def test_a_storage_holding_another_run_is_refused_then_taken_only_by_that_runs_c
     assert RunStorage(str(store)).owner() == checkpoint.load(tmp_path / "c").run_id != owner
 
 
+@pytest.mark.slow
 def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(tmp_path):
     """Another run (another host) takes the storage over mid-run: this run's copies are then
     refused (its files are not overwritten), the status and the progress line say why, and

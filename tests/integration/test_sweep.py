@@ -52,6 +52,7 @@ def test_resume_needs_a_sweep_and_nothing_else(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_stopped_sweep_keeps_its_trials_episodes_and_continues_without_redoing_finished_ones(tmp_path):
     sweep_dir = tmp_path / "sweep"
     trials = sweep_dir / "trials"

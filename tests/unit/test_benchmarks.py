@@ -179,3 +179,40 @@ def test_an_arm_trained_on_other_stimuli_shows_its_test_on_the_built_in_set_besi
     assert "| 0.50 / 0.50 / 0.50 (0.90 / 0.90 / 0.90) |" in row
     mixed = arm_summary("D", [trial(1, 0.4, 0.8), {k: v for k, v in trial(2, 0.6, 1.0).items() if k != "cross_test"}])
     assert "cross_test" not in mixed and "(0.90" not in table([mixed])  # only where every seed has one
+
+
+def test_the_figure_pools_seeds_and_checks_the_targets(tmp_path):
+    """experiments.figure on made-up trials: the means over seeds, the claims' intervals and
+    each target's verdict, and the figures drawn."""
+    from experiments.figure import figures, summarise, table
+
+    def trial(reward, seed, level):
+        tests = [1000 * k + 1 for k in range(1, 11)]
+        curves = {"train_episode": list(range(50, 10001, 50)), "test_episode": tests}
+        for j in ("pan", "tilt", "vergence"):
+            curves[f"train_{j}"] = [level * 2] * 200
+            curves[f"test_{j}"] = [level * (1 + 1 / k) for k in range(1, 11)]
+        claims = {j: {"v_shape_trained": 1.6 + 0.1 * seed, "v_shape_random": 1.0, "mean_abs_after_1": 0.9,
+                      "mean_abs_after_2": level, "test_mean_abs_after_1": 0.8, "test_mean_abs_after_2": level}
+                  for j in ("pan", "tilt", "vergence")}
+        behaviour = {"starts": [-4.0, 0.0, 4.0], "iterations": 2, "n_stimuli": 1,
+                     **{j: {"mean": [[4, 2, 1], [0, 0, 0], [4, 2, 1]], "sd": [[0] * 3] * 3} for j in ("pan", "tilt", "vergence")}}
+        controlled = {"errors": [-4.0, 0.0, 4.0], "n_stimuli": 1,
+                      **{j: {"trained": [2.0, 1.0, 2.0], "random": [1.0, 1.0, 1.0]} for j in ("pan", "tilt", "vergence")}}
+        return {"reward": reward, "seed": seed, "config": {"eval_every": 1000}, "curves": curves,
+                "final_test": {j: level + 0.01 * seed for j in ("pan", "tilt", "vergence")}, "cross_tests": [],
+                "claims": claims, "sets": {"behaviour": behaviour, "controlled": controlled}}
+
+    trials = [trial("new", s, 0.4) for s in (1, 2)] + [trial("old", s, 2.0) for s in (1, 2)]
+    summary = summarise(trials)
+    assert summary["new"]["final_large"]["pan"]["mean"] == pytest.approx(0.415)
+    assert summary["new"]["test_points"] == list(range(1000, 10001, 1000))
+    verdicts = {t["target"]: t["met"] for t in summary["targets"]}
+    assert verdicts["every seed below 1 on every joint at the end (large test)"]
+    assert verdicts["the seeds' mean <= 0.5 on every joint at the end"]
+    assert verdicts["reward old's mean above new's at every test"] and verdicts["the 90 % intervals apart from 2 000 on"]
+    assert verdicts["the V-ratio against random weights >= 1.3 on every joint in every seed"]
+    assert verdicts["the seeds' mean below 1 at every test from 4 000 on"]  # 0.4 x 1.25 at 4 000: below
+    assert "| new | 1, 2 |" in table(summary)
+    figures(summary, trials, tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"training.png", "behaviour.png", "behaviour-seeds.png", "vshape.png"}

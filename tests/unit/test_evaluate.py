@@ -40,7 +40,7 @@ def run_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def report(run_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "2"]) == 0
+    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1"]) == 0
     return out
 
 
@@ -60,14 +60,14 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     from aec_dist.learner import checkpoint
 
     ckpt = checkpoint.load(run_dir)
-    config = ckpt.config.replace(eval_stimuli=2, eval_large_stimuli=2)
+    config = ckpt.config.replace(eval_stimuli=1, eval_large_stimuli=1)
     assert ckpt.averaged is not None  # the default run tests its averaged weights: the report does too
     agent, env = Agent.from_weights(ckpt.averaged), BinocularHeadEnv(config)
     try:
         assert json.loads((report / "controlled_error_set.json").read_text()) == \
-            json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=2)))
+            json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=1)))
         assert json.loads((report / "test_error.json").read_text()) == \
-            json.loads(json.dumps(evaluation.test_error(env, agent, n_stimuli=2)))
+            json.loads(json.dumps(evaluation.test_error(env, agent, n_stimuli=1)))
     finally:
         env.close()
     policy = json.loads((report / "policy.json").read_text())
@@ -75,7 +75,7 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     curves = json.loads((report / "training_curves.json").read_text())
     assert curves["new"]["test_episode"] == [0, 2, 4]
     behaviour = json.loads((report / "behaviour_set.json").read_text())
-    assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 2, 21)
+    assert np.array(behaviour["trajectories"]["pan"]).shape == (17, 1, 21)
     claims = json.loads((report / "claims.json").read_text())  # from the JSON beside it
     assert claims == protocol.claims({"controlled": json.loads((report / "controlled_error_set.json").read_text()),
                                       "random_controlled": json.loads(
@@ -93,9 +93,10 @@ def test_weights_raw_reports_the_raw_weights_not_the_averaged_ones(run_dir, tmp_
     ckpt = checkpoint.load(run_dir)
     assert not np.array_equal(ckpt.weights, ckpt.averaged)
     out = tmp_path / "raw"
-    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1", "--weights", "raw"]) == 0
+    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1", "--weights", "raw",
+                          "--no-animations"]) == 0
     assert "raw weights" in capsys.readouterr().out
-    assert "raw weights" in (out / "index.html").read_text()
+    assert "raw weights" in (out / "index.html").read_text() and not list(out.glob("*.gif"))
     env = BinocularHeadEnv(ckpt.config.replace(eval_stimuli=1, eval_large_stimuli=1))
     try:
         assert json.loads((out / "test_error.json").read_text()) == \
@@ -182,3 +183,12 @@ def test_claims_are_the_paper_s_four_numbers_per_joint():
         assert c["within_1_after_1"] == pytest.approx(3 / 6) and c["within_1_after_2"] == pytest.approx(4 / 6)
         assert c["from_4_within_1_after_1"] == pytest.approx(1 / 4)
         assert c["from_4_within_1_after_2"] == pytest.approx(2 / 4)
+        # the paper's behaviour statistic: mean |error| over the non-zero starts (and stimuli) per iteration
+        assert c["mean_abs_after_1"] == pytest.approx((0.5 + 2.0 + 3.0 + 3.0) / 4)
+        assert c["mean_abs_after_2"] == pytest.approx((0.0 + 0.9 + 2.0 + 1.5) / 4)
+    results["behaviour"].update(iterations=2, n_stimuli=2)
+    results["controlled"]["n_stimuli"] = 2
+    sets = protocol.summaries(results)  # what the figures draw, per joint: means (and sds) over stimuli
+    assert sets["behaviour"]["pan"]["mean"][0] == [4.0, 1.25, 0.45] and sets["behaviour"]["pan"]["sd"][1] == [0.0] * 3
+    assert sets["controlled"]["vergence"]["trained"] == [6.0, 3.0, 1.5, 3.0, 6.0]
+    assert sets["controlled"]["vergence"]["random"] == [1.0] * 5

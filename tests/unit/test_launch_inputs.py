@@ -62,3 +62,16 @@ def test_reads_need_the_token_beyond_loopback_unless_opened():
     assert launch.reads_need_the_token_beyond_loopback(wide, {}).grpc_read_token
     assert not launch.reads_need_the_token_beyond_loopback(wide, {"grpc_read_token": False}).grpc_read_token
     assert not launch.reads_need_the_token_beyond_loopback(Config(), {}).grpc_read_token  # the README's commands
+
+
+def test_a_fresh_launch_into_a_folder_holding_a_checkpoint_is_refused(cwd, capsys):
+    import gzip
+    import shutil
+    from pathlib import Path
+
+    (cwd / "a").mkdir()
+    with gzip.open(Path(__file__).parents[1] / "fixtures" / "checkpoint-9229e20.pt.gz") as src, \
+            open(cwd / "a" / "checkpoint.pt", "wb") as out:
+        shutil.copyfileobj(src, out)
+    assert launch.main(["--run-dir", "a", "--grpc-address", "127.0.0.1:0"]) == 2
+    assert "a already holds a checkpoint of an earlier run: continue it with --resume a" in capsys.readouterr().err

@@ -21,8 +21,9 @@ def test_quickstart_has_the_two_commands():
     run, test = block_after(text, "run-command"), block_after(text, "test-command")
     assert len(run) == 1 and len(test) == 1
     assert run[0].endswith("-m aec_dist.launch") and "pip install -e ." in run[0]
-    assert test[0].endswith("-m pytest") and 'pip install -e ".[test]"' in test[0]
-    assert "<!-- test-command -->" in (ROOT / ".ci" / "run").read_text()  # CI runs exactly this block
+    assert test[0].endswith('-m pytest -m "not slow"') and 'pip install -e ".[test]"' in test[0]
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "<!-- test-command -->" in ci and "pytest -m slow" in ci  # CI runs exactly this block, then the slow ones
 
 
 def test_every_fault_in_the_matrix_names_a_test_that_exists():

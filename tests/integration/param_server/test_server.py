@@ -99,12 +99,10 @@ def test_status_does_not_queue_behind_updates(server):
     tag, _ = ray.get(actor.latest.remote())
     one = ray.put(Push(worker=1, base=tag, gradient=np.full(N, 1e-4, np.float32), **EMPTY))
     pending = [actor.push.remote(one) for _ in range(200)]  # ~1-2 s of queued updates
-    start = time.perf_counter()
     status = ray.get(actor.status.remote())
-    latency = time.perf_counter() - start
     ray.get(pending)
     done = status.updates_applied + sum(status.updates_dropped.values())
-    assert done < 200 and latency < 0.5, (done, latency)
+    assert done < 200, done  # answered while pushes still queued (no wall-clock limit: load would break it)
 
 
 def test_checkpoint_and_budget(server, tmp_path):
