@@ -270,6 +270,8 @@ class Status:
     """episodes, updates_applied, dropped_<reason>, restarts: as checkpoints keep them."""
     shards: list[dict[str, Any]] = field(default_factory=list)
     """With --shards: each shard's span, version and pid."""
+    storage_lost: str = ""
+    """Why --storage is no longer this run's (another launch took it over): the run stops."""
     view_error: str = ""
     """The last failure of a view of the log (TensorBoard, Ray metrics, tests.jsonl, a log sync):
     the run goes on, the log itself is whole."""

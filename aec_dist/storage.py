@@ -15,6 +15,7 @@ pod's, a node's) up to its last checkpoint, with its log up to the last sync.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -26,6 +27,10 @@ OWNER = "aec_dist_run.json"
 owns, and a run checks it before each upload (two hosts sharing a URI do not interleave)."""
 LOGS = ("metrics.jsonl", "metrics.rolled_back.jsonl", "tests.jsonl", "tests.rolled_back.jsonl", "run.json")
 """The logs a run keeps in its storage, besides tensorboard/ (the token never goes there)."""
+
+
+CLAIM_SETTLE_S = 2.0
+"""A remote claim is read back after this long: a claim by another launch within it wins."""
 
 
 class StorageError(RuntimeError):
@@ -106,12 +111,39 @@ class RunStorage:
         except (OSError, ValueError) as e:
             raise StorageError(f"--storage {self.uri}: cannot read {OWNER}: {e}") from e
 
-    def claim(self, run_id: str) -> None:
-        """This run's copy from now on (a run continuing the owner's takes it over)."""
+    def claim(self, run_id: str, expected: str = "") -> None:
+        """This run's copy from now on: taken from `expected` (the run it continues; "" for an
+        empty storage). StorageError if another run holds it: two launches against one empty
+        storage do not both train into it. On a local or file:// storage the claim of an empty
+        one is atomic (the owner file is created exclusively); elsewhere (S3, GCS: pyarrow has
+        no conditional write) it is written, then read back after CLAIM_SETTLE_S, so two claims
+        within that window are not told apart (docs/operations.md)."""
+        record = json.dumps({"run_id": run_id, "claimed": time.time()}).encode()
         with self._lock:
             self.fs.create_dir(self.root, recursive=True)
+            owner = self.owner()
+            if owner not in (expected, run_id):
+                raise StorageError(f"--storage {self.uri} holds run {owner}'s copy (claimed meanwhile): not taking it")
+            if self.local is not None:
+                path = self.local / OWNER
+                try:
+                    if owner in ("", "unknown"):
+                        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                    else:
+                        fd = os.open(path.with_name(f".{OWNER}.part"), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+                except FileExistsError:
+                    raise StorageError(f"--storage {self.uri} was claimed by run {self.owner()} meanwhile: not "
+                                       "taking it") from None
+                with os.fdopen(fd, "wb") as out:
+                    out.write(record)
+                if owner not in ("", "unknown"):
+                    os.replace(path.with_name(f".{OWNER}.part"), path)
+                return
             with self.fs.open_output_stream(self._path(OWNER)) as out:
-                out.write(json.dumps({"run_id": run_id, "claimed": time.time()}).encode())
+                out.write(record)
+        time.sleep(CLAIM_SETTLE_S)
+        if (now := self.owner()) != run_id:
+            raise StorageError(f"--storage {self.uri} was claimed by run {now} at the same time: not taking it")
 
     def check_owner(self, run_id: str) -> None:
         owner = self.owner()

@@ -15,7 +15,7 @@ import numpy as np
 
 from aec_dist.config import Config
 from aec_dist.learner import checkpoint
-from aec_dist.storage import RunStorage, Syncer
+from aec_dist.storage import RunStorage, StorageError, Syncer
 
 
 @dataclass
@@ -30,16 +30,33 @@ class Snapshot:
     """Each worker's mirrored replay buffer (Mirrors.states())."""
 
 
+def _retried_check(storage: RunStorage, tries: int = 6) -> str:
+    """The storage's check after a restart, with back-off (1, 2, 4, 8, 16 s): "" once it passes,
+    else the last error (reported; the run goes on and its uploads say the rest)."""
+    error = ""
+    for k in range(tries):
+        try:
+            storage.check()
+            return ""
+        except StorageError as e:
+            error = f"after a restart: {e}"
+            if k < tries - 1:
+                time.sleep(2**k)
+    return error
+
+
 CLOSE_UPLOAD_S = 120.0
 """At the end, how long the last checkpoint's copy to --storage may take."""
 
 
 class Durability:
     def __init__(self, config: Config, run_id: str, layout: list, state: Callable[[Any], tuple],
-                 restored: bool, version: int, restarted: bool = False):
+                 restored: bool, version: int, restarted: bool = False, continued: str = ""):
         """state: turns a snapshot's applier part into (weights, Adam state, averaged weights).
         restarted: Ray restarted this server; the storage was claimed at the run's start, and
-        is not taken back from a run that claimed it since (its uploads are refused instead)."""
+        is not taken back from a run that claimed it since (its uploads are refused instead),
+        and a storage that fails its check now is retried, not fatal (a restart must not kill
+        a recoverable run). continued: the run this one continues (it takes the storage from it)."""
         self.config, self.run_id, self.layout, self.state = config, run_id, layout, state
         self.path = Path(config.run_dir) / checkpoint.FILE_NAME
         self.last = {"path": str(self.path) if restored else "", "version": version,
@@ -47,10 +64,13 @@ class Durability:
         """The last checkpoint written (and why the latest attempt failed, if it did)."""
         self._lock = threading.Lock()  # one save at a time: a checkpoint never goes back a version
         self.storage = RunStorage(config.storage) if config.storage else None
+        self.check_error = ""
         if self.storage is not None:  # checked here too: this node may lack what the launcher's had (credentials)
-            self.storage.check()
             if not restarted:
-                self.storage.claim(run_id)
+                self.storage.check()
+                self.storage.claim(run_id, expected=continued)
+            else:
+                self.check_error = _retried_check(self.storage)
         self.syncer = (Syncer(self.storage, Path(config.run_dir), config.storage_sync_s, run_id)
                        if self.storage is not None else None)
         # the copy to --storage, on a thread of its own: a slow or hung storage never holds the log's
@@ -126,7 +146,11 @@ class Durability:
         return dict(self.last)
 
     def storage_error(self) -> str:
-        return self.syncer.error if self.syncer is not None else ""
+        return (self.syncer.error if self.syncer is not None else "") or self.check_error
+
+    def ownership_lost(self) -> str:
+        """Why the storage is no longer this run's ("" while it is): the run then stops."""
+        return next((e for e in (self.storage_error(), self.last.get("error", "")) if "copy, not this run's" in e), "")
 
     def close(self) -> str:
         """The last copies to --storage (the checkpoint's, then the logs', everything closed and

@@ -103,7 +103,8 @@ class ParameterServer:
         self.recent: collections.deque[dict] = collections.deque(maxlen=20)
         self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
         self.durability = Durability(config, run_id, self.layout, self.applier.state, restored=source is not None,
-                                     version=self.version, restarted=restarted)
+                                     version=self.version, restarted=restarted,
+                                     continued=ckpt.run_id if ckpt is not None and ckpt.run_id != run_id else "")
         self.recorder = Recorder(self.run_dir, run_id, self.counters["episodes"], restored=source is not None,
                                  tensorboard=config.tensorboard, save=self.durability.save, background=background_writes)
         in_place = source is not None and Path(source).resolve() == self.ckpt_path.resolve()
@@ -365,7 +366,8 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
         writer_error=(server.recorder.error or server.recorder.stuck(WRITER_STUCK_S)
                       or server.durability.stuck(UPLOAD_STUCK_S)),
         view_error=server.recorder.view_error,
-        storage_error=server.durability.storage_error(), restored_from=server.restored_from,
+        storage_error=server.durability.storage_error(), storage_lost=server.durability.ownership_lost(),
+        restored_from=server.restored_from,
         counters={**counters, "checkpoints_superseded": server.recorder.superseded},
         restored_version=server.restored_version,
         log_gap=server.log_gap, started=server.started)

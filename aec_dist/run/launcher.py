@@ -237,6 +237,9 @@ class Launcher:
         if status.writer_error and self.run.request_stop(f"the run's log cannot be written ({status.writer_error})"):
             # a full disk: end cleanly now (the records wait in the server's memory) rather than train unlogged
             self.events.append(f"stopping: the run's log cannot be written: {status.writer_error}")
+        if status.storage_lost and self.run.request_stop(f"the run lost its --storage ({status.storage_lost})"):
+            # another launch owns the copy now: training on would only pile up refused uploads
+            self.events.append(f"stopping: the run lost its --storage: {status.storage_lost}")
         superseded = status.counters.get("checkpoints_superseded", 0)
         if superseded > self._superseded:  # saves slower than the cadence: only the newest waits (memory bounded)
             self.events.append(f"checkpoint: {superseded - self._superseded} due checkpoint(s) replaced by a newer "

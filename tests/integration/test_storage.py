@@ -128,8 +128,9 @@ def test_a_storage_holding_another_run_is_refused_then_taken_only_by_that_runs_c
 @pytest.mark.slow
 def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(tmp_path):
     """Another run (another host) takes the storage over mid-run: this run's copies are then
-    refused (its files are not overwritten), the status and the progress line say why, and
-    the launch ends with an error: its last copy did not happen."""
+    refused (its files are not overwritten), the status and the progress line say why, the
+    run stops by itself (training on would only pile up refused copies) and the launch ends
+    with an error: its last copy did not happen."""
     import grpc
 
     from aec_dist.v1 import status_pb2_grpc as pb_grpc
@@ -144,16 +145,18 @@ def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(t
     try:
         wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= 3 and (store / "metrics.jsonl").is_file(), 180,
                  what="a first copy")
-        RunStorage(str(store)).claim("someone-else")
+        storage = RunStorage(str(store))
+        with pytest.raises(StorageError, match="claimed meanwhile"):  # a fresh claim of a run's storage: refused
+            storage.claim("someone-else")
+        storage.claim("someone-else", expected=storage.owner())  # a continuation of the run takes it over
         failed = wait_for(lambda: (st := grpc_status(stub)) and st.storage_error and st, 60, what="the sync to fail")
         assert "holds run someone-else's copy, not this run's" in failed.storage_error
         (store / "metrics.jsonl").write_text("theirs\n")  # (after a refused sync: none of ours is under way)
-        wait_for(lambda: "storage: --storage" in output.text(), 30, what="the progress line to say it")
-        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= failed.episodes + 3 and st.storage_error, 120,
-                 what="more refused syncs")
+        out = output.wait(timeout=180)  # it stops by itself
     finally:
-        proc.send_signal(signal.SIGINT)
-    out = output.wait(timeout=120)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    assert "stopping: the run lost its --storage" in out and "storage: --storage" in out, out
     assert proc.returncode == 1 and "error: the last copy to --storage failed" in out, out
     assert (store / "metrics.jsonl").read_text() == "theirs\n"  # not overwritten
 

@@ -46,3 +46,32 @@ def test_a_hung_storage_holds_only_its_copy_and_the_newest_checkpoint_is_copied_
         assert durability.info()["stored"] == str(tmp_path / "store") and durability.stuck(0.1) == ""
     finally:
         gate.set()
+
+
+def test_claiming_a_storage_is_atomic_locally_and_a_restart_retries_its_check(tmp_path, monkeypatch):
+    """Two launches against one empty storage: the second claim fails, whoever was first (the
+    owner file is created exclusively); a continuation takes it from the run it continues. A
+    server restarting while the storage fails its check is not killed: the check is retried."""
+    import pytest
+
+    from aec_dist.param_server import durability
+    from aec_dist.storage import RunStorage, StorageError
+
+    storage = RunStorage(str(tmp_path / "store"))
+    storage.claim("run-a")
+    with pytest.raises(StorageError, match="holds run run-a's copy"):
+        RunStorage(str(tmp_path / "store")).claim("run-b")
+    storage.claim("run-c", expected="run-a")
+    assert storage.owner() == "run-c"
+    failures = []
+
+    def flaky_check():
+        if len(failures) < 2:
+            failures.append(1)
+            raise StorageError("503 SlowDown")
+
+    monkeypatch.setattr(storage, "check", flaky_check)
+    monkeypatch.setattr(durability.time, "sleep", lambda s: None)
+    assert durability._retried_check(storage) == "" and len(failures) == 2
+    monkeypatch.setattr(storage, "check", lambda: (_ for _ in ()).throw(StorageError("gone")))
+    assert durability._retried_check(storage) == "after a restart: gone"
