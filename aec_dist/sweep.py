@@ -32,7 +32,16 @@ import time
 from pathlib import Path
 
 from aec_dist import launch  # first: it sets gRPC's environment before grpc is imported
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, parse_value, typed_values, worker_cpus
+from aec_dist.config import (
+    Config,
+    ConfigError,
+    build_parser,
+    config_from_args,
+    parse_value,
+    redacted_uri,
+    typed_values,
+    worker_cpus,
+)
 from aec_dist.hardware import machine
 from aec_dist.interfaces import Status
 from aec_dist.learner.checkpoint import CheckpointError
@@ -421,6 +430,9 @@ def _spec(args, parser, argv: list[str]) -> tuple[Path, dict]:
             raise SweepError(f"--cross-stimuli: {e}") from None
     base = launch.absolute_paths(launch.reads_need_the_token_beyond_loopback(config_from_args(args, parser),
                                                                              typed_values(args)))
+    if redacted_uri(base.storage) != base.storage:  # its trials' configs are stored, so with the URI redacted
+        raise SweepError(f"--storage {redacted_uri(base.storage)}: a sweep stores its trials' configurations, and "
+                         "these URI options would be stored redacted: give them to the storage library instead")
     grid, seeds = parse_grid(args.grid), parse_seeds(args.seeds)
     spec = {"base": base.persistable(), "grid": {"seed": seeds, "reward": args.rewards, **grid},
             "trials": trials(seeds, args.rewards, grid),

@@ -303,8 +303,8 @@ class ParameterServer:
     def curves(self, max_points: int = 500) -> dict[str, list]:
         """Test errors (every evaluation) and training numbers (means over blocks of
         episodes, merged further to at most max_points)."""
-        history = self.recorder.snapshot()
-        return {"tests": history["tests"], "losses": merged_curve(history["losses"], max_points)}
+        history = self.recorder.snapshot()  # (the tests capped as the losses are: the newest max_points)
+        return {"tests": history["tests"][-max_points:], "losses": merged_curve(history["losses"], max_points)}
 
     def _throughput(self, now: float, window_s: float = 30.0) -> dict[str, float]:
         points = [p for p in self.rate_window if now - p[0] <= window_s]

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aec_dist.config import OPERATIONAL, Config, ConfigError, parse_value
+from aec_dist.config import OPERATIONAL, REDACTED, Config, ConfigError, parse_value
 from aec_dist.learner import checkpoint
 from aec_dist.sim.stimuli import absolute_spec
 from aec_dist.storage import CHECKPOINT, RunStorage, StorageError, check_uri, is_uri
@@ -153,6 +153,10 @@ def merge(ckpt: checkpoint.Checkpoint, source: str, typed: dict[str, Any], overr
             raise ResumeError(
                 f"{flag(name)} {value!r} differs from the run's {old!r} ({source} continues the run it was written by): "
                 f"change it with --override {name}={value} (recorded in the run), or start a new run")
+    for name in ("storage",):  # a URI option persisted redacted (a secret): the stored value cannot be used
+        if REDACTED in str(values[name]) and name not in typed:
+            raise ResumeError(f"the run's --{name} was stored with options redacted ({values[name]}): give "
+                              f"--{name} again, with them")
     overrides = {n: [getattr(stored, n), v] for n, v in overrides.items() if v != getattr(stored, n)}
     values.update({n: new for n, (_, new) in overrides.items()})
     values["resume"] = source if is_uri(source) else os.path.abspath(source)

@@ -130,3 +130,14 @@ def test_the_configuration_page_is_generated_from_the_current_dataclass():
     page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
     assert page.read_text() == markdown(), "docs/configuration.md is stale: python -m aec_dist.config > " \
                                            "docs/configuration.md"
+
+
+def test_storage_uris_are_persisted_with_every_unknown_option_redacted():
+    from aec_dist.config import redacted_uri
+
+    cfg = Config(storage="s3://b/runs/x?endpoint_override=10.0.0.5:9000&scheme=http&role_arn=arn:aws:iam::1:role/r")
+    stored = cfg.persistable()["storage"]
+    assert stored == "s3://b/runs/x?endpoint_override=10.0.0.5:9000&scheme=http&role_arn=<redacted>"
+    assert redacted_uri("/mnt/runs/x") == "/mnt/runs/x" and redacted_uri("gs://b/p") == "gs://b/p"
+    assert redacted_uri("s3://key:secret@b/p") == "s3://<redacted>@b/p"
+    assert cfg.storage.endswith("role/r")  # the live value is the user's

@@ -208,3 +208,12 @@ def torch_payload(folder: Path) -> dict:
     import torch
 
     return torch.load(folder / checkpoint.FILE_NAME, weights_only=True)
+
+
+def test_a_stored_storage_uri_with_redacted_options_must_be_given_again(run_a):
+    ckpt = checkpoint.load(run_a)
+    ckpt.config = ckpt.config.replace(storage="s3://b/x?role_arn=<redacted>")
+    with pytest.raises(ResumeError, match="stored with options redacted .* give --storage again"):
+        resume.merge(ckpt, str(run_a), {"resume": str(run_a), "episodes": 9}, {})
+    again = resume.merge(ckpt, str(run_a), {"resume": str(run_a), "episodes": 9, "storage": "s3://b/x?role_arn=r"}, {})
+    assert again.config.storage == "s3://b/x?role_arn=r"
