@@ -223,6 +223,9 @@ def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_p
             proc.kill()
     assert proc.returncode == 1 and "stopping: the run's log cannot be written" in out, out
     assert "error: the run's log could not be written" in out
+    # records were waiting when the run stopped, so the final checkpoint would be ahead of the log: refused
+    assert int(failed.writer_error.split("; ")[1].split(" record")[0]) >= 1
+    assert "error: the final checkpoint failed (version" in out and "not saved: the log is behind" in out, out
     text = (run_dir / "metrics.jsonl").read_text()
     assert len(text) <= limit and text.endswith("\n")
     records = [json.loads(line) for line in text.splitlines()]  # every line whole

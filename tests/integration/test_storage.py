@@ -2,6 +2,7 @@
 S3-protocol server on loopback (no mock of the client): a run whose disk is lost is
 resumed from its bucket with every step counted once."""
 
+import contextlib
 import os
 import shutil
 import signal
@@ -54,18 +55,39 @@ def test_files_round_trip_through_a_local_storage_folder(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_survives_the_loss_of_its_disk(tmp_path, s3_uri):
-    first = launch(["--workers", "2", "--episodes", "30", "--eval-every", "0", "--checkpoint-every", "10",
-                    "--storage", s3_uri, "--storage-sync-s", "1", "--run-dir", "a", *tiny()], cwd=tmp_path)
-    assert first.returncode == 0, first.stdout + first.stderr
-    shutil.rmtree(tmp_path / "a")  # the disk (a pod's, a node's) is gone; the bucket is not
-    second = launch(["--workers", "2", "--episodes", "50", "--eval-every", "0", "--resume", s3_uri,
-                     "--storage", s3_uri, "--run-dir", "b", *tiny()], cwd=tmp_path)
+    """The disk (a pod's, a node's) is lost mid-run, with the launcher and its Ray (SIGKILL),
+    not after a clean finish: the run goes on from the bucket's copy, losing only what is
+    newer than its last checkpoint there, and counts every step once."""
+    from tests.ray_helpers import descendants, start_launch, wait_for
+
+    proc = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "10",
+                         "--storage", s3_uri, "--storage-sync-s", "1", "--run-dir", "a", *tiny()], cwd=tmp_path)
+    try:
+        storage = RunStorage(s3_uri)
+
+        def stored_version():
+            if not storage.exists("checkpoint.pt"):
+                return 0
+            storage.download("checkpoint.pt", tmp_path / "peek" / "checkpoint.pt")
+            return checkpoint.load(tmp_path / "peek").version
+
+        wait_for(lambda: stored_version() >= 20, 300, interval=2, what="two checkpoints in the bucket")
+    finally:
+        for pid in [proc.pid, *descendants(proc.pid)]:  # the node dies: the launcher, its Ray, every actor
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait()
+    shutil.rmtree(tmp_path / "a")  # the disk is gone; the bucket is not
+    stored = stored_version()
+    second = launch(["--workers", "2", "--episodes", str(stored + 20), "--eval-every", "0", "--resume", s3_uri,
+                     "--run-dir", "b", *tiny()], cwd=tmp_path)
     assert second.returncode == 0, second.stdout + second.stderr
     assert "fetched checkpoint.pt, metrics.jsonl" in second.stdout
     b = checkpoint.load(tmp_path / "b")
-    assert b.version == 50 and b.counters["episodes"] == 50
+    assert b.version == stored + 20 and b.counters["episodes"] == stored + 20  # from the bucket's checkpoint on
     steps = sorted(r["step"] for r in read_jsonl(tmp_path / "b" / "metrics.jsonl") if r.get("applied"))
-    assert steps == list(range(1, 51))  # the log goes on from the bucket's copy, no step twice
+    assert steps == sorted(set(steps)) and steps[-1] == stored + 20  # the log goes on from the bucket's, no step twice
+    assert set(range(stored + 1, stored + 21)) <= set(steps)
     assert RunStorage(s3_uri).exists("checkpoint.pt")
 
 

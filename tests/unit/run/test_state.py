@@ -154,8 +154,11 @@ def test_a_resize_is_refused_until_the_run_trains():
     from aec_dist.run.launcher import Launcher, ResizeError
 
     launcher = Launcher(Config())  # a resize while it starts could give two workers one index
-    with pytest.raises(ResizeError, match="not training \\(it is starting\\)"):
-        launcher.resize(3)
+    launcher.server = object()  # its server is up: only the run's state says no
+    for state in ("starting", "stopping"):
+        launcher.run.set(state=state)
+        with pytest.raises(ResizeError, match=f"not training \\(it is {state}\\)"):
+            launcher.resize(3)
 
 
 def test_a_removed_worker_that_restarts_stays_removed():
@@ -166,3 +169,34 @@ def test_a_removed_worker_that_restarts_stays_removed():
     table.remove([1])
     table.register(1, "n1", 101, 0, 0)  # Ray restarted it before its removal finished
     assert table.view(0.0)[1].state == "removed" and table.view(0.0)[1].restarts == 1
+
+
+def test_a_grow_whose_server_call_fails_releases_the_cpus_it_reserved():
+    """A resize that reserved CPUs for new workers, then could not tell the server, gives the
+    reservation back (all or nothing: no placement group leaks)."""
+    from aec_dist.config import Config
+    from aec_dist.run.launcher import Launcher
+
+    class Pool:
+        slots, removed, released = [0, 1], [], []
+
+        def active(self):
+            return [0, 1]
+
+        def reserve(self, n):
+            return [f"bundle-{k}" for k in range(n)]
+
+        def release(self, reserved):
+            self.released.append(reserved)
+
+    class Server:
+        class set_workers:  # noqa: N801 - as a Ray actor method reads
+            @staticmethod
+            def remote(*args):
+                raise RuntimeError("the server is gone")
+
+    launcher = Launcher(Config())
+    launcher.pool, launcher.server = Pool(), Server()
+    with pytest.raises(RuntimeError, match="the server is gone"):
+        launcher._resize(3)
+    assert launcher.pool.released == [["bundle-0"]]
