@@ -79,6 +79,8 @@ class RunStorage:
             raise StorageError("--storage needs pyarrow") from e
         self.uri = uri
         self.local = local_path(uri)
+        self.claimed = ""
+        """The run this object claimed the storage for (its owner file is renewed if it disappears)."""
         """The local folder it is (a path or file:// URI): written to temporary names and moved."""
         try:
             self.fs, self.root = fs.FileSystem.from_uri(uri if is_uri(uri) else str(Path(uri).resolve()))
@@ -138,15 +140,20 @@ class RunStorage:
                     out.write(record)
                 if owner not in ("", "unknown"):
                     os.replace(path.with_name(f".{OWNER}.part"), path)
+                self.claimed = run_id
                 return
             with self.fs.open_output_stream(self._path(OWNER)) as out:
                 out.write(record)
         time.sleep(CLAIM_SETTLE_S)
         if (now := self.owner()) != run_id:
             raise StorageError(f"--storage {self.uri} was claimed by run {now} at the same time: not taking it")
+        self.claimed = run_id
 
     def check_owner(self, run_id: str) -> None:
         owner = self.owner()
+        if owner == "unknown" and self.claimed == run_id:  # its owner file expired (a lifecycle rule): claim it again
+            self.claim(run_id, expected="unknown")
+            owner = self.owner()
         if owner != run_id:
             raise StorageError(f"--storage {self.uri} now holds run {owner or 'nothing'}'s copy, not this run's "
                                f"({run_id}): not overwriting it")

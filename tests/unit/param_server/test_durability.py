@@ -75,3 +75,19 @@ def test_claiming_a_storage_is_atomic_locally_and_a_restart_retries_its_check(tm
     assert durability._retried_check(storage) == "" and len(failures) == 2
     monkeypatch.setattr(storage, "check", lambda: (_ for _ in ()).throw(StorageError("gone")))
     assert durability._retried_check(storage) == "after a restart: gone"
+
+
+def test_an_owner_file_that_expired_is_claimed_again_by_its_run(tmp_path):
+    """An S3 lifecycle rule that expires the owner file mid-run: the run that claimed the
+    storage claims it again at its next upload, instead of having every upload refused."""
+    from aec_dist.storage import OWNER, RunStorage
+
+    storage = RunStorage(str(tmp_path / "store"))
+    storage.claim("run-a")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "metrics.jsonl").write_text("{}\n")
+    storage.upload(tmp_path / "run" / "metrics.jsonl", run_id="run-a")
+    (tmp_path / "store" / OWNER).unlink()  # expired
+    assert storage.owner() == "unknown"
+    storage.upload(tmp_path / "run" / "metrics.jsonl", run_id="run-a")
+    assert storage.owner() == "run-a"
