@@ -13,6 +13,7 @@ import pytest
 from aec_dist import sweep
 from aec_dist.learner import checkpoint
 from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, group_key
+from aec_dist.run import trial
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import EMBEDDED, grpc_status, wait_for
 
@@ -66,12 +67,12 @@ def test_a_stopped_sweep_keeps_its_trials_episodes_and_continues_without_redoing
          "--max-concurrent", "1", "--batch-size", "50", "--no-tensorboard", *EMBEDDED],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        wait_for(lambda: (second / sweep.GRPC_ADDRESS_FILE).is_file() or proc.poll() is not None, 240,
+        wait_for(lambda: (second / trial.GRPC_ADDRESS_FILE).is_file() or proc.poll() is not None, 240,
                  what="the second trial's start")
         assert proc.poll() is None, proc.stdout.read()  # (the sweep did not end early)
         assert (first / TRIAL_FILE).is_file()  # one at a time: the first trial has finished
         # while it trains, a trial is a normal run: its status answers over gRPC
-        address = (second / sweep.GRPC_ADDRESS_FILE).read_text().strip()
+        address = (second / trial.GRPC_ADDRESS_FILE).read_text().strip()
         with grpc.insecure_channel(address) as channel:
             stub = pb_grpc.StatusServiceStub(channel)
             status = wait_for(lambda: (s := grpc_status(stub)) is not None and s.episodes >= 3 and s, 120,

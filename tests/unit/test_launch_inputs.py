@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from aec_dist import launch
+from aec_dist.run import inputs
 
 
 @pytest.fixture
@@ -59,9 +60,9 @@ def test_reads_need_the_token_beyond_loopback_unless_opened():
     from aec_dist.config import Config
 
     wide = Config(grpc_address="0.0.0.0:50051")
-    assert launch.reads_need_the_token_beyond_loopback(wide, {}).grpc_read_token
-    assert not launch.reads_need_the_token_beyond_loopback(wide, {"grpc_read_token": False}).grpc_read_token
-    assert not launch.reads_need_the_token_beyond_loopback(Config(), {}).grpc_read_token  # the README's commands
+    assert inputs.reads_need_the_token_beyond_loopback(wide, {}).grpc_read_token
+    assert not inputs.reads_need_the_token_beyond_loopback(wide, {"grpc_read_token": False}).grpc_read_token
+    assert not inputs.reads_need_the_token_beyond_loopback(Config(), {}).grpc_read_token  # the README's commands
 
 
 def test_a_fresh_launch_into_a_folder_holding_a_checkpoint_is_refused(cwd, capsys):

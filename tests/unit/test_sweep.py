@@ -7,6 +7,7 @@ import pytest
 
 from aec_dist import sweep
 from aec_dist.config import Config
+from aec_dist.run import trial
 
 
 def test_the_first_signal_writes_the_stop_file_the_second_interrupts(tmp_path, monkeypatch):
@@ -26,12 +27,12 @@ def test_the_first_signal_writes_the_stop_file_the_second_interrupts(tmp_path, m
 
 def test_a_trial_finds_the_stop_file_of_its_sweep(tmp_path):
     cfg = Config(run_dir=str(tmp_path / "trials" / "reward-new_seed-1"))
-    assert sweep.stop_file(cfg) == tmp_path / sweep.STOP_FILE
+    assert trial.stop_file(cfg) == tmp_path / trial.STOP_FILE
 
 
 def test_cross_stimuli_names_several_sets_each_checked_and_absolute(tmp_path, monkeypatch, capsys):
     (tmp_path / "images").mkdir()
-    assert sweep.cross_sets(" builtin, images ,procedural+skimage:2,") == ["builtin", "images", "procedural+skimage:2"]
+    assert trial.cross_sets(" builtin, images ,procedural+skimage:2,") == ["builtin", "images", "procedural+skimage:2"]
     monkeypatch.chdir(tmp_path)
     code = sweep.main(["--sweep-dir", "s", "--cross-stimuli", "builtin,procedural,nowhere", "--episodes", "1"])
     assert code == 2 and "--cross-stimuli: stimulus folder 'nowhere' does not exist" in capsys.readouterr().err

@@ -111,7 +111,7 @@ def test_schedules_parse_and_bad_ones_fail_clearly():
                           ("8000:pan_gain=2;5000:pan_gain=1", "must increase")):
         with pytest.raises(PerturbationError, match=message):
             Schedule(text)
-    from aec_dist.launch import check_inputs  # a bad --perturb is refused before anything starts
+    from aec_dist.run.inputs import check_inputs  # a bad --perturb is refused before anything starts
 
     with pytest.raises(ConfigError, match="perturb: unknown perturbation"):
         check_inputs(Config(perturb="10:vergence_gian=2"))
