@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -74,8 +74,8 @@ class Push:
 @dataclass
 class PushReply:
     applied: bool
-    reason: str
-    """"applied", or why not: a DropReason's value."""
+    reason: DropReason | Literal["applied"]
+    """"applied", or why not (a DropReason: a str, so it compares and prints as its value)."""
     latest: WeightsTag
     weights_ref: list
     """[ObjectRef of Weights] for `latest`, wrapped in a list so Ray passes the reference;

@@ -28,6 +28,7 @@ from pathlib import Path
 from aec_dist.config import Config, ConfigError, build_parser, typed_values
 from aec_dist.learner import checkpoint
 from aec_dist.learner.precision import PrecisionError, resolve_precision
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import staleness_warning
 from aec_dist.run import resume
 from aec_dist.run.cluster import connect
@@ -147,7 +148,7 @@ def _run(config: Config, console: Console, token: str, continuation: Continuatio
         return 2
     try:
         console.started(how, ray.cluster_resources().get("CPU", 0), grpc_address, token_path(config), dashboard)
-        for warning in (staleness_warning(config.max_staleness, config.workers, config.mode), plaintext_warning(config)):
+        for warning in (staleness_warning(config.max_staleness, config.workers, mode_of(config)), plaintext_warning(config)):
             if warning:
                 console.line(warning)
         outcome = train(launcher, console)

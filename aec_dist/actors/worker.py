@@ -33,6 +33,7 @@ from aec_dist.learner.agent import Agent, play_episode, worker_rng
 from aec_dist.learner.networks import AECNet
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.shard import shard_spans
 from aec_dist.param_server.wire import WeightsClient, encode_gradient
 from aec_dist.sim.env import BinocularHeadEnv
@@ -50,10 +51,10 @@ class SimulatorWorker:
         self.env = BinocularHeadEnv(config)
         self.net = AECNet()
         self.agent = Agent(self.net)
-        self.learner_mode = config.mode == "learner"
-        self.spans = shard_spans(config.shards, self.net) if config.shards > 1 else []  # --shards: a slice each
+        self.mode = mode_of(config)
+        self.spans = shard_spans(self.mode.shards, self.net) if self.mode.shards > 1 else []  # a slice each
         # in learner mode the buffer only draws batches (the learner gathers them from its mirror)
-        self.buffer = ReplayBuffer(config.buffer_size, patches=not self.learner_mode)
+        self.buffer = ReplayBuffer(config.buffer_size, patches=self.mode.worker_buffer_patches)
         self.restarts = 0  # as the server counts them: a new process cannot know
         hello = ray.get(self._register())
         if hello["mirror"] is not None:  # a restarted worker (or a continued run's) keeps its experience
@@ -84,7 +85,7 @@ class SimulatorWorker:
             # the new server knows nothing of this worker: introduce it (and its restart count), send the buffer
             self._register()
             restored = self.server.restore_mirror.remote(self.index, self.buffer.state())
-            if self.learner_mode:  # the learner gathers this worker's next batch from it: wait
+            if self.mode.learner:  # the learner gathers this worker's next batch from it: wait
                 ray.get(restored)
 
     def _settle(self, pending, adopt: bool) -> bool:
@@ -124,7 +125,7 @@ class SimulatorWorker:
                                    reward_scale=cfg.reward_scale, seed=seed)
             self.buffer.add(episode.magno, episode.actions, episode.rewards)
             t1 = time.perf_counter()
-            if self.learner_mode:  # the learner computes the update on the batch drawn here
+            if not self.mode.worker_computes_gradients:  # the learner computes the update on the batch drawn here
                 grad, metrics, drawn, sharded = None, {}, self.buffer.draw(self.rng, cfg.batch_size), {}
             else:
                 grad, metrics = compute_gradients(self.net, self.buffer.sample(self.rng, cfg.batch_size),
@@ -144,7 +145,7 @@ class SimulatorWorker:
             summary = {**episode.summary(), **metrics, "perf/episode_s": t1 - t0,
                        "perf/reply_wait_s": t3 - t2, "perf/fetch_s": fetch_s,
                        "perf/cycle_cpu_s": time.process_time() - cpu0 + self._push_cpu_s}
-            if not self.learner_mode:  # (in learner mode the server records perf/learner_update_s)
+            if self.mode.worker_computes_gradients:  # (in learner mode the server records perf/learner_update_s)
                 summary["perf/gradient_s"] = t2 - t1
             cpu0 = time.process_time()
             pending = self.server.push.remote(Push(worker=self.index, base=base, gradient=grad,

@@ -13,6 +13,7 @@ for a checkpoint. The server decides (staleness, drops, versions) and calls thes
 from __future__ import annotations
 
 import collections
+import enum
 import os
 import sys
 import threading
@@ -29,6 +30,7 @@ from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.update import compute_gradients
 from aec_dist.param_server import policy
 from aec_dist.param_server.mirrors import Mirrors
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.shard import create_shards, gather_state, shard_spans
 from aec_dist.param_server.wire import decode_gradient
 
@@ -60,9 +62,20 @@ class Applier(Protocol):
     def state(self, snapshot: Any) -> tuple[np.ndarray, dict, np.ndarray | None]:
         """On the writer thread: (weights, Adam state, averaged weights) of the snapshot."""
 
-    def settle(self, wait: str) -> None: ...
+    def settle(self, wait: Settle) -> None: ...
 
     def status(self) -> dict[str, Any]: ...
+
+
+class Settle(enum.Enum):
+    """How long `Applier.settle` waits for applies sent to the shards."""
+
+    ALL = "all"
+    """Every apply sent (the synchronous mode: its worker fetches exactly this version)."""
+    BACKLOG = "backlog"
+    """Those beyond SHARD_INFLIGHT pushes (the asynchronous push path)."""
+    READY = "ready"
+    """Only those finished, without waiting (status calls)."""
 
 
 class LocalAdam:
@@ -102,7 +115,7 @@ class LocalAdam:
     def state(self, snapshot: Any) -> tuple[np.ndarray, dict, np.ndarray | None]:
         return snapshot
 
-    def settle(self, wait: str) -> None:
+    def settle(self, wait: Settle) -> None:
         pass
 
     def status(self) -> dict[str, Any]:
@@ -156,7 +169,7 @@ class ShardedAdam:
     def __init__(self, config: Config, net: AECNet, flat: np.ndarray, adam: Adam, averaged: np.ndarray | None,
                  version: int):
         self.config = config
-        self.spans = shard_spans(config.shards, net)
+        self.spans = shard_spans(mode_of(config).shards, net)
         self.shards = create_shards(self.spans, net, flat, adam.state_dict(), config, version, averaged)
         self.versions = [version] * len(self.shards)  # each shard's last confirmed apply
         self.pids = ray.get([shard.pid.remote() for shard in self.shards])
@@ -194,20 +207,20 @@ class ShardedAdam:
             raise RuntimeError(f"the shards are at versions {[s['version'] for s in states]}, not {version}")
         return gather_state(states)
 
-    def settle(self, wait: str) -> None:
-        """Collect the shards' finished applies, oldest first, waiting for "all" (the
+    def settle(self, wait: Settle) -> None:
+        """Collect the shards' finished applies, oldest first, waiting for ALL (the
         synchronous mode: its worker then fetches exactly this version), for the
-        "backlog" beyond SHARD_INFLIGHT pushes, or only taking those "ready". An apply that
+        BACKLOG beyond SHARD_INFLIGHT pushes, or only taking those READY. An apply that
         failed (a shard died, or a slice was lost with its worker before the shard fetched
         it) would leave the shards at different versions: this process ends instead, and
         Ray restarts the server from its checkpoint with new shards (as after a killed
         server). Status calls only take what is "ready", and not while the push thread waits."""
-        if not self._applies_lock.acquire(blocking=wait != "ready"):
+        if not self._applies_lock.acquire(blocking=wait is not Settle.READY):
             return
         try:
             while self._applies:
                 refs = self._applies[0]
-                if not (wait == "all" or (wait == "backlog" and len(self._applies) > SHARD_INFLIGHT)):
+                if not (wait is Settle.ALL or (wait is Settle.BACKLOG and len(self._applies) > SHARD_INFLIGHT)):
                     ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
                     if len(ready) < len(refs):
                         return
@@ -230,8 +243,9 @@ class ShardedAdam:
 
 def create(config: Config, net: AECNet, flat: np.ndarray, adam: Adam, averaged: np.ndarray | None, version: int,
            mirrors: Mirrors) -> Applier:
-    if config.mode == "learner":
+    mode = mode_of(config)
+    if mode.learner:
         return CentralLearner(config, flat, adam, averaged, version, mirrors)
-    if config.shards > 1:
+    if mode.shards > 1:
         return ShardedAdam(config, net, flat, adam, averaged, version)
     return LocalAdam(config, flat, adam, averaged, version)

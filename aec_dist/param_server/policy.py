@@ -9,6 +9,9 @@ import numpy as np
 
 from aec_dist.config import ConfigError
 from aec_dist.interfaces import DropReason, Push
+from aec_dist.param_server.modes import Mode
+
+GRADIENTS = Mode("gradients")
 
 
 def staleness_bound(max_staleness: int, workers: int) -> int:
@@ -24,21 +27,21 @@ def staleness_bound(max_staleness: int, workers: int) -> int:
     return 3 * workers + 8 if max_staleness == -1 else max_staleness
 
 
-def check_staleness_bound(max_staleness: int, workers: int, mode: str = "gradients") -> None:
+def check_staleness_bound(max_staleness: int, workers: int, mode: Mode = GRADIENTS) -> None:
     """Refuse a bound that would drop most gradients: staleness is about workers-1, so a
     bound below that drops more than half of them (0 with N > 1 drops almost all). In
     learner mode no gradient is ever stale: any bound is fine."""
-    if mode == "gradients" and max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
+    if mode.can_be_stale and max_staleness != -1 and workers > 1 and max_staleness < workers - 1:
         raise ConfigError(
             f"max_staleness {max_staleness} with {workers} workers would drop most gradients (their staleness is "
             f"about workers-1 = {workers - 1}); leave it at -1 (3*workers+8 = {3 * workers + 8}) or give >= "
             f"{2 * workers}" + (" (0, the synchronous mode, is for 1 worker)" if max_staleness == 0 else ""))
 
 
-def staleness_warning(max_staleness: int, workers: int, mode: str = "gradients") -> str:
+def staleness_warning(max_staleness: int, workers: int, mode: Mode = GRADIENTS) -> str:
     """A warning for a bound that will drop some gradients in a normal run ("" if none; in
     learner mode there are no gradients to drop)."""
-    if mode == "gradients" and max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
+    if mode.can_be_stale and max_staleness != -1 and workers > 1 and max_staleness < 2 * workers:
         return (f"warning: max_staleness {max_staleness} is below 2*workers = {2 * workers}: expect some gradients "
                 f"dropped as stale (the default, -1, is 3*workers+8 = {3 * workers + 8})")
     return ""

@@ -49,8 +49,10 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, init_weights
 from aec_dist.learner.optimiser import Adam, lr_factor_at
 from aec_dist.param_server import appliers
+from aec_dist.param_server.appliers import Settle
 from aec_dist.param_server.durability import Durability, Snapshot
 from aec_dist.param_server.mirrors import Mirrors
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import StalenessBound
 from aec_dist.param_server.recorder import Recorder, merged_curve
 from aec_dist.param_server.workers import WorkerTable
@@ -62,8 +64,8 @@ class ParameterServer:
                  publish_interval_s: float | None = None):
         import torch
 
-        # the learner computes updates with the workers' thread count; applying Adam needs one
-        torch.set_num_threads(config.torch_threads if config.mode == "learner" else 1)
+        self.mode = mode_of(config)
+        torch.set_num_threads(self.mode.server_threads(config))
         self.config, self.run_id = config, run_id
         self.run_dir = Path(config.run_dir)
         self.ckpt_path = self.run_dir / checkpoint.FILE_NAME
@@ -89,7 +91,7 @@ class ParameterServer:
             flat, self.version = init_weights(config.seed)[1].flat, 0
         if restarted:  # counted with or without a checkpoint to restart from
             self.counters["restarts"] += 1
-        self.mirrors = Mirrors(config.buffer_size, patches=config.mode == "learner")
+        self.mirrors = Mirrors(config.buffer_size, patches=self.mode.mirror_patches)
         for worker, state in (ckpt.replay.items() if ckpt is not None else ()):
             if worker < config.workers:  # (a continuation with fewer workers leaves the others' behind)
                 self.mirrors.restore(worker, state)
@@ -126,13 +128,12 @@ class ParameterServer:
         summary = dict(push.summary)
         if push.sent_at:
             summary["perf/queue_s"] = max(0.0, now - push.sent_at)  # waiting behind other pushes
-        learner = self.config.mode == "learner"
         with self._lock:
             self.workers.heartbeat(push.worker, now)
             if push.base is None:  # played on weights it never got (a worker's fetches all met a dead shard)
                 staleness, reason, admitted = 0, DropReason.MALFORMED, None
             else:
-                staleness = 0 if learner else self.version - push.base.version  # learner mode: never stale
+                staleness = self.version - push.base.version if self.mode.can_be_stale else 0
                 reason, admitted = self._admit(push, staleness, summary)
         gradient = None
         if reason is None:
@@ -149,7 +150,7 @@ class ParameterServer:
                 self.counters[f"dropped_{reason}"] += 1
             record = self._record(push, reason, staleness, summary, now)
             self.recorder.emit(record)  # under the lock: a snapshot of version v follows v's record
-        self.applier.settle("all" if self.config.max_staleness == 0 else "backlog")
+        self.applier.settle(Settle.ALL if self.config.max_staleness == 0 else Settle.BACKLOG)
         if reason is None:
             self._mark_change(record.step)
         return self._reply(push, reason, record)
@@ -159,7 +160,7 @@ class ParameterServer:
             return DropReason.BUDGET, None
         if push.base.incarnation != self.incarnation:
             return DropReason.RESTART, None
-        if self.config.mode == "learner":
+        if not self.mode.can_be_stale:  # (learner mode) how far behind the weights it played on were
             summary["perf/acting_lag"] = self.version - push.base.version  # versions behind, while playing
         return self.applier.admit(push, staleness, self.bound(push.base.version))
 
@@ -170,7 +171,7 @@ class ParameterServer:
         self.workers.applied(push.worker, staleness)
         if push.worker in self.workers.removed:  # its last batch is gathered: its mirror can go
             self.mirrors.drop(push.worker)
-        elif self.config.mode != "learner":  # (learner mode mirrored it when admitting it)
+        elif self.mode.mirror_on_apply:  # (learner mode mirrored it when admitting it)
             self.mirrors.add(push.worker, push.magno, push.actions, push.rewards)
         self.recent.append(summary)
         self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
@@ -198,7 +199,7 @@ class ParameterServer:
         if done:
             with self._lock:
                 self.workers.stopped(push.worker)
-        return PushReply(applied=reason is None, reason=str(reason or "applied"), latest=tag, weights_ref=ref,
+        return PushReply(applied=reason is None, reason=reason or "applied", latest=tag, weights_ref=ref,
                          stop=done, perturbation=record.perturbation)
 
     def _budget_reached(self) -> bool:
@@ -292,7 +293,7 @@ class ParameterServer:
 
     @ray.method(concurrency_group="control")
     def status(self) -> Status:
-        self.applier.settle("ready")  # the shards' versions as of now
+        self.applier.settle(Settle.READY)  # the shards' versions as of now
         now = time.time()
         with self._lock:  # a consistent copy; the pushes change these
             copied = (dict(sorted(self.staleness_hist.items())), list(self.recent), dict(self.counters), self.version,
@@ -359,9 +360,9 @@ def assemble_status(server: ParameterServer, now: float, hist: dict, recent: lis
         server_pid=os.getpid(), workers_target=server.bound.workers, writer_backlog=server.recorder.backlog(),
         # Little's law: pushes waiting = their mean wait x the rate they are taken at
         push_backlog=latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"],
-        mode=config.mode, perturbation=server.schedule.state(k).text(),
+        mode=server.mode.name, perturbation=server.schedule.state(k).text(),
         perturbation_since=server.schedule.changes[k][0] if k >= 0 else 0, perturbation_index=k,
-        learner_device=server.applier.device_text() if config.mode == "learner" else "",
+        learner_device=server.applier.device_text() if server.mode.learner else "",
         shard_versions=[shard["version"] for shard in shards], shards=shards,
         writer_error=(server.recorder.error or server.recorder.stuck(WRITER_STUCK_S)
                       or server.durability.stuck(UPLOAD_STUCK_S)),
@@ -406,13 +407,11 @@ def _restarted_by_ray() -> bool:
 
 
 def learner_cpus(config: Config) -> int:
-    return config.torch_threads if config.mode == "learner" else 0
+    return mode_of(config).server_cpus(config)
 
 
 def learner_gpus(config: Config) -> int:
-    """The GPU the learner reserves: one with learner_device cuda (the launcher resolves
-    "auto" to cuda where its node has a GPU and torch sees CUDA)."""
-    return 1 if config.mode == "learner" and config.learner_device == "cuda" else 0
+    return mode_of(config).server_gpus(config)
 
 
 def create(config: Config, run_id: str, resume: str, node_id: str, background_writes: bool = True,

@@ -10,6 +10,7 @@ from typing import TextIO
 
 from aec_dist.config import Config, worker_cpus
 from aec_dist.interfaces import Status
+from aec_dist.param_server.modes import mode_of
 from aec_dist.sim.head import JOINTS
 
 RAY_NOISE = ("A worker died or was killed while executing a task", "The actor died unexpectedly",
@@ -41,15 +42,13 @@ class Console:
 
     def run_line(self, run_id: str, config: Config, status: Status, precision: str, impl: str, cpus: float) -> None:
         workers = f"{config.workers} worker{'s' if config.workers != 1 else ''}"
-        if config.mode == "gradients":
-            where = "workers compute gradients" + (f"; weights and Adam in {config.shards} shards"
-                                                   if config.shards > 1 else "")
+        mode = mode_of(config)
+        where = mode.words(config)
+        if not mode.learner:
             arithmetic = (f"gradients in {precision} (--precision {config.precision}, as resolved on this CPU) by the "
                           f"{impl} update (--update-impl {config.update_impl})")
             bound = f", staleness bound {status.staleness.bound}"
         else:
-            where = (f"learner mode: the parameter server computes every update on {config.torch_threads} CPU(s)"
-                     + (" and a GPU" if config.learner_device == "cuda" else ""))
             arithmetic = (f"updates on {status.learner_device} (--precision {config.precision}, --learner-device "
                           f"{config.learner_device}) by the {impl} update (--update-impl {config.update_impl})")
             bound = ""  # learner mode is never stale

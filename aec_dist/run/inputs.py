@@ -12,6 +12,7 @@ from pathlib import Path
 from aec_dist.config import Config, ConfigError
 from aec_dist.learner import checkpoint
 from aec_dist.learner.precision import resolve_precision
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import check_staleness_bound
 from aec_dist.run.launcher import LaunchError
 from aec_dist.run.resume import PATH_FIELDS, Continuation, absolute
@@ -37,7 +38,7 @@ def check_inputs(config: Config, continuation: Continuation | None = None) -> No
         raise ConfigError(f"perturb: {e}") from None
     resolve_precision(config.precision)  # raises PrecisionError for a bad AEC_NATIVE_BF16
     # (at launch, not in Config: an old checkpoint's config stays readable)
-    check_staleness_bound(config.max_staleness, config.workers, config.mode)
+    check_staleness_bound(config.max_staleness, config.workers, mode_of(config))
     check_uri("storage", config.storage)
     check_uri("resume", config.resume)
     check_tls(config)

@@ -16,6 +16,7 @@ from aec_dist.config import MAX_WORKERS, Config, ConfigError, worker_cpus
 from aec_dist.interfaces import Status
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.param_server.mirrors import mirror_bytes
+from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import check_staleness_bound, staleness_bound, staleness_warning
 from aec_dist.run.evaluations import Evaluations
 from aec_dist.run.pool import PlacementError, WorkerPool
@@ -48,13 +49,14 @@ def check_memory(config: Config, workers: int, available_bytes: float) -> None:
     ~98 MB per worker at 1 000 transitions; gradients mode ~25 MB) and copies them into each
     checkpoint's snapshot: refuse a count whose mirrors and that copy would take more than half
     the server's node's free memory (a run that would be OOM-killed hours in, then at every restart)."""
-    mirrors = workers * mirror_bytes(config.buffer_size, learner=config.mode == "learner")
+    mode = mode_of(config)
+    mirrors = workers * mirror_bytes(config.buffer_size, learner=mode.mirror_patches)
     need = mirrors + workers * mirror_bytes(config.buffer_size, learner=False)  # + the snapshot's copy
     if need > available_bytes / 2:
         raise ConfigError(f"--workers {workers} with --buffer-size {config.buffer_size} keeps {need / 2**30:.1f} GiB "
                           f"of replay buffers (mirrors and their checkpoint copy) on the parameter server's node, more "
                           f"than half of its {available_bytes / 2**30:.1f} GiB free memory: use fewer workers or a "
-                          "smaller --buffer-size" + (", or --mode gradients" if config.mode == "learner" else ""))
+                          "smaller --buffer-size" + (", or --mode gradients" if mode.learner else ""))
 
 
 def free_memory() -> float:
@@ -73,7 +75,7 @@ def with_learner_device(config: Config, node_gpus: float | None = None) -> Confi
     run directory is), so "auto" is cuda where this node has a GPU and this torch sees
     CUDA, else cpu; "cuda" on a node without either is refused. node_gpus: this node's
     GPUs (default: Ray's count for it)."""
-    if config.mode != "learner" or config.learner_device == "cpu":
+    if not mode_of(config).learner or config.learner_device == "cpu":
         return config
     import torch
 
@@ -185,7 +187,7 @@ class Launcher:
         if self.reserved is not None:
             raise ResizeError("this run's CPUs are a sweep trial's reservation: its worker count is fixed")
         try:
-            check_staleness_bound(self.config.max_staleness, count, self.config.mode)
+            check_staleness_bound(self.config.max_staleness, count, mode_of(self.config))
             check_memory(self.config, count - len(self.pool.active()), free_memory())  # the new ones
         except ConfigError as e:
             raise ResizeError(str(e)) from None
@@ -218,7 +220,7 @@ class Launcher:
                 self.pool.release(reserved)
             raise
         bound = staleness_bound(self.config.max_staleness, count)
-        warning = staleness_warning(self.config.max_staleness, count, self.config.mode)
+        warning = staleness_warning(self.config.max_staleness, count, mode_of(self.config))
         self.events.append(f"resize: {before} -> {count} workers" + (f", added {added}" if added else "")
                            + (f", removing {removed} after their push in flight" if removed else "")
                            + f"; staleness bound {bound}" + (f"  {warning}" if warning else ""))

@@ -6,6 +6,7 @@ import pytest
 
 from aec_dist.config import Config, ConfigError
 from aec_dist.interfaces import DropReason
+from aec_dist.param_server.modes import Mode, mode_of
 from aec_dist.param_server.policy import (
     StalenessBound,
     check_magnitude,
@@ -23,12 +24,12 @@ def test_the_default_staleness_bound_follows_the_workers():
 @pytest.mark.parametrize("workers, bound, refused", [(2, 0, True), (12, 8, True), (12, 11, False), (1, 0, False)])
 def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
     config = Config(workers=workers, max_staleness=bound)  # a checkpoint's config stays readable
-    if refused:  # the launch refuses it (launch.check_inputs)
+    if refused:  # the launch refuses it (run/inputs.check_inputs)
         with pytest.raises(ConfigError, match="would drop most gradients"):
             check_staleness_bound(config.max_staleness, config.workers)
     else:
         check_staleness_bound(config.max_staleness, config.workers)
-    check_staleness_bound(bound, workers, "learner")  # in learner mode nothing is stale: any bound is fine
+    check_staleness_bound(bound, workers, Mode("learner"))  # in learner mode nothing is stale: any bound is fine
     with pytest.raises(ConfigError, match="max_staleness must be >= 0, or -1"):
         Config(max_staleness=-2)
 
@@ -36,7 +37,7 @@ def test_a_bound_that_drops_most_gradients_is_refused(workers, bound, refused):
 def test_a_bound_below_twice_the_workers_warns():
     assert "expect some gradients dropped as stale" in staleness_warning(10, 12)
     assert staleness_warning(-1, 12) == staleness_warning(24, 12) == staleness_warning(0, 1) == ""
-    assert staleness_warning(10, 12, mode="learner") == ""  # learner mode drops no gradient as stale
+    assert staleness_warning(10, 12, mode=Mode("learner")) == ""  # learner mode drops no gradient as stale
 
 
 
@@ -53,3 +54,15 @@ def test_magnitudes_that_are_dropped():
     assert check_magnitude(3.0, 1e6) is None
     assert check_magnitude(math.inf, 1e6) == check_magnitude(math.nan, 1e6) == DropReason.NONFINITE == "nonfinite"
     assert check_magnitude(2e6, 1e6) == DropReason.TOO_LARGE
+
+
+def test_the_mode_is_read_in_one_place_and_says_what_each_side_does():
+    gradients, sharded, learner = (mode_of(Config(mode=m, shards=k)) for m, k in
+                                   (("gradients", 1), ("gradients", 3), ("learner", 1)))
+    assert gradients.worker_computes_gradients and gradients.can_be_stale and gradients.mirror_on_apply
+    assert not gradients.mirror_patches and gradients.server_cpus(Config()) == 0
+    assert sharded.shards == 3 and "in 3 shards" in sharded.words(Config(shards=3))
+    assert learner.learner and not learner.worker_computes_gradients and not learner.can_be_stale
+    assert learner.mirror_patches and not learner.mirror_on_apply
+    assert learner.server_cpus(Config(mode="learner", torch_threads=2)) == 2
+    assert learner.server_gpus(Config(mode="learner", learner_device="cuda")) == 1
