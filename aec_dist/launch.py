@@ -25,7 +25,8 @@ import signal
 import sys
 from pathlib import Path
 
-from aec_dist.config import Config, ConfigError, build_parser, typed_values
+from aec_dist.config import Config, ConfigError
+from aec_dist.flags import build_parser, typed_values
 from aec_dist.learner import checkpoint
 from aec_dist.learner.precision import PrecisionError, resolve_precision
 from aec_dist.param_server.modes import mode_of
@@ -49,11 +50,13 @@ from aec_dist.run.inputs import (
     read_token,
     reads_need_the_token_beyond_loopback,
 )
-from aec_dist.run.launcher import Launcher, LaunchError, check_capacity
+from aec_dist.run.launcher import Launcher
+from aec_dist.run.placement import LaunchError, check_capacity
 from aec_dist.run.resume import Continuation
 from aec_dist.sim.stimuli import StimulusError
-from aec_dist.status_service import GrpcError, TokenError, write_token
+from aec_dist.status_service import GrpcError
 from aec_dist.storage import RunStorage, StorageError
+from aec_dist.tokens import TokenError, write_token
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,8 @@ from google.protobuf.json_format import MessageToDict
 
 from aec_dist.config import MAX_WORKERS
 from aec_dist.sim.head import JOINTS
-from aec_dist.status_service import MIN_INTERVAL_S, TOKEN_ENV, is_loopback
+from aec_dist.status_service import MIN_INTERVAL_S
+from aec_dist.tokens import TOKEN_ENV, is_loopback
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 

@@ -18,16 +18,10 @@ The port is bound exclusively (SO_REUSEPORT off): a port already taken is an err
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import hmac
 import math
-import os
-import re
-import secrets
-import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Protocol
 
 import grpc
@@ -36,11 +30,11 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from aec_dist.interfaces import Status, TestErrors
+from aec_dist.status_proto import _test, change_key, to_proto
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 
 SERVICE = pb.DESCRIPTOR.services_by_name["StatusService"].full_name
-TOKEN_FILE = "grpc_token"
 WATCH_POLL_S = 0.25
 MIN_INTERVAL_S = 0.1
 MAX_STREAMS = 16
@@ -56,15 +50,6 @@ SERVER_OPTIONS = [("grpc.so_reuseport", 0),
                   ("grpc.max_connection_age_ms", 3_600_000), ("grpc.max_connection_age_grace_ms", 300_000)]
 """Dead peers found by keepalive, idle and old connections closed: no client holds a slot for ever."""
 MAX_HISTORY_POINTS = 5000
-PRIVATE_CONFIG = ("run_dir", "resume", "storage", "stimuli", "address", "grpc_token_file", "grpc_tls_cert",
-                  "grpc_tls_key")
-"""Config fields an open read does not show: where the run's files, copies and cluster are."""
-
-
-def is_loopback(address: str) -> bool:
-    """Whether a host:port (or host) stays on this machine."""
-    host = address.rpartition(":")[0] if ":" in address and not address.endswith("]") else address
-    return host.strip("[]") in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 class GrpcError(RuntimeError):
@@ -83,120 +68,6 @@ class RunControl(Protocol):
     def request_stop(self, reason: str) -> None: ...
 
     def resize(self, count: int) -> dict: ...
-
-
-TOKEN_ENV = "AEC_GRPC_TOKEN"
-
-
-MIN_TOKEN_BYTES = 16
-"""A token given (not generated: 32 random bytes) must be at least this long."""
-
-
-class TokenError(ValueError):
-    """A control token that is too short to keep anyone out."""
-
-
-def choose_token(given: str = "", token_file: str = "") -> str:
-    """The control token: from --grpc-token-file, else the AEC_GRPC_TOKEN environment
-    variable, else --grpc-token, else a new one (OSError for an unreadable file, TokenError
-    for a given one shorter than MIN_TOKEN_BYTES)."""
-    chosen = (Path(token_file).read_text().strip() if token_file else "") or os.environ.get(TOKEN_ENV, "") or given
-    if chosen and len(chosen.encode()) < MIN_TOKEN_BYTES:
-        source = "--grpc-token-file" if token_file else TOKEN_ENV if os.environ.get(TOKEN_ENV) else "--grpc-token"
-        raise TokenError(f"the control token of {source} has {len(chosen.encode())} bytes: give at least "
-                         f"{MIN_TOKEN_BYTES} (or none: one is generated)")
-    return chosen or secrets.token_urlsafe(32)
-
-
-def write_token(run_dir: str, token: str) -> None:
-    """Write the token to <run dir>/grpc_token with mode 0600 (where a user or script reads
-    it); never into run.json, checkpoints or logs."""
-    path = Path(run_dir) / TOKEN_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # a new file, 0600 from its creation (mkstemp), moved over the old one: the token is never
-    # written into a file that someone else can read, even for a moment
-    fd, tmp = tempfile.mkstemp(prefix=f".{TOKEN_FILE}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(token + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def resolve_token(run_dir: str, given: str = "", token_file: str = "") -> str:
-    """choose_token, written to the run directory (write_token)."""
-    token = choose_token(given, token_file)
-    write_token(run_dir, token)
-    return token
-
-
-PRIVATE_TEXT = ("storage_error", "writer_error", "view_error", "stop_reason", "error")
-"""Status texts that can name the run's files or its storage: an open read gets them redacted."""
-_URI = re.compile(r"\b[a-zA-Z][a-zA-Z0-9+.-]*://\S+")
-_PATH = re.compile(r"(?<![\w.:/-])/(?:[^\s'\"(),;]+)")
-
-
-def redact(text: str) -> str:
-    """A status text with its URIs and absolute paths replaced by <uri> and <path> (an open read)."""
-    return _PATH.sub("<path>", _URI.sub("<uri>", text))
-
-
-def to_proto(status: Status, private: bool = True) -> pb.Status:
-    """A run's Status as the gRPC message: the same field names, one to one; the nested
-    messages from their dataclasses (the fields the proto lacks are left out). The token is
-    never in it; private=False (an open read) leaves out PRIVATE_CONFIG too."""
-    msg = pb.Status()
-    for f in pb.Status.DESCRIPTOR.fields:
-        value = getattr(status, f.name)
-        if f.name == "config":
-            msg.config.update({k: ("<set>" if v else "") if k == "grpc_token" or (k in PRIVATE_CONFIG and not private)
-                               else str(v) for k, v in value.items()})
-        elif f.name == "workers":
-            msg.workers.extend(_message(pb.WorkerStatus, w) for _, w in sorted(value.items()))
-        elif f.name == "staleness":
-            msg.staleness.CopyFrom(_message(pb.Staleness, value, histogram={int(k): int(v) for k, v in
-                                                                              value.histogram.items()}))
-            msg.staleness.buckets.extend(pb.StalenessBucket(staleness=int(k), count=int(v))
-                                         for k, v in sorted(value.histogram.items(), key=lambda kv: int(kv[0])))
-        elif f.name in ("latest_test", "latest_large_test"):
-            getattr(msg, f.name).CopyFrom(_test(value))
-        elif f.name == "last_checkpoint" and not private:  # its path names the run directory
-            msg.last_checkpoint.CopyFrom(_message(pb.CheckpointInfo, value, path="<set>" if value.path else "",
-                                                  error=redact(value.error)))
-        elif f.name in PRIVATE_TEXT and not private:
-            setattr(msg, f.name, redact(value))
-        elif f.message_type is not None and not f.is_repeated:
-            getattr(msg, f.name).CopyFrom(_message(getattr(pb, f.message_type.name), value))
-        elif f.message_type is not None:  # a map
-            getattr(msg, f.name).update({k: v for k, v in value.items() if isinstance(v, (int, float, str))})
-        elif f.is_repeated:
-            getattr(msg, f.name).extend(value)
-        else:
-            setattr(msg, f.name, value)
-    return msg
-
-
-def _message(cls, value, **overrides):
-    """A proto message from a dataclass of the same field names (those the message has)."""
-    names = {f.name for f in cls.DESCRIPTOR.fields} - set(overrides)
-    return cls(**{k: v for k, v in dataclasses.asdict(value).items() if k in names}, **overrides)
-
-
-def _test(test: TestErrors) -> pb.TestErrors:
-    return _message(pb.TestErrors, test, joints={j: _message(pb.JointTest, t) for j, t in test.joints.items()},
-                    raw={j: _message(pb.JointTest, t) for j, t in test.raw.items()})
-
-
-def change_key(status: Status) -> tuple:
-    """What WatchStatus compares: the run's state, counts, tests, checkpoint and errors (not
-    clocks and rolling means, which change with every poll)."""
-    workers = tuple((i, w.state, w.episodes, w.restarts) for i, w in sorted(status.workers.items()))
-    return (status.state, status.weight_version, status.episodes, str(status.updates_dropped), workers,
-            status.latest_test.episode, status.latest_large_test.episode, status.stop_reason,
-            status.last_checkpoint.version, status.last_checkpoint.error, status.writer_error, status.storage_error,
-            status.error, status.workers_target, status.perturbation)
 
 
 class StatusServicer(pb_grpc.StatusServiceServicer):

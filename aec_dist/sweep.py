@@ -35,21 +35,14 @@ from aec_dist.run.cluster import quiet_grpc
 
 quiet_grpc()  # before anything below imports grpc
 
-from aec_dist.config import (
-    Config,
-    ConfigError,
-    build_parser,
-    config_from_args,
-    parse_value,
-    redacted_uri,
-    typed_values,
-)
+from aec_dist.config import Config, ConfigError, redacted_uri
+from aec_dist.flags import build_parser, config_from_args, parse_value, typed_values
 from aec_dist.learner.checkpoint import CheckpointError
 from aec_dist.learner.precision import PrecisionError
 from aec_dist.report.sweep import SWEEP_FILE, table, write_summary
 from aec_dist.run.cluster import connect
 from aec_dist.run.inputs import absolute_paths, check_inputs, reads_need_the_token_beyond_loopback
-from aec_dist.run.launcher import LaunchError, with_learner_device
+from aec_dist.run.placement import LaunchError, with_learner_device
 from aec_dist.run.trial import BUILTIN, STOP_FILE, cross_sets, run_trial, trial_config, trial_cpus
 from aec_dist.sim.stimuli import StimulusError, StimulusSet, absolute_spec
 

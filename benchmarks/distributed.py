@@ -124,13 +124,13 @@ def server_capacity(pushes: int = 200) -> dict:
 
     from aec_dist.interfaces import Push
     from aec_dist.learner.networks import AECNet
-    from aec_dist.param_server import server as ps
+    from aec_dist.param_server import actor as ps_actor
 
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="ERROR")
     try:
         with tempfile.TemporaryDirectory() as tmp:
             config = Config(run_dir=tmp, max_staleness=10**9, tensorboard=False, checkpoint_every=10**9)
-            actor = ps.create(config, "bench", "", ray.get_runtime_context().get_node_id())
+            actor = ps_actor.create(config, "bench", "", ray.get_runtime_context().get_node_id())
             tag, _ = ray.get(actor.latest.remote())
             n = AECNet().n_params
             push = Push(worker=0, base=tag, gradient=np.full(n, 1e-6, np.float32),

@@ -121,7 +121,7 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, sha
     import ray
 
     from aec_dist.learner.networks import AECNet
-    from aec_dist.param_server import server as ps
+    from aec_dist.param_server import actor as ps_actor
 
     with tempfile.TemporaryDirectory() as tmp:
         run_id = uuid.uuid4().hex[:8]
@@ -129,12 +129,12 @@ def measure(n: int, variant: str, wire: str, cycle_s: float, seconds: float, sha
         # the defaults: logs, TB, checkpoints
         config = Config(run_dir=tmp, workers=n, episodes=0, wire=wire, shards=shards)
         today = variant in ("background", "sharded")
-        server = ps.create(config, run_id, "", ray.get_runtime_context().get_node_id(), background_writes=today,
+        server = ps_actor.create(config, run_id, "", ray.get_runtime_context().get_node_id(), background_writes=today,
                            publish_interval_s=None if today else 0.0)
         status = ray.get(server.status.remote())
         generator_class = ray.remote(num_cpus=0)(Generator)
         k = min(n, GENERATORS_MAX)
-        generators = [generator_class.remote(ps.actor_name(run_id), wire, shards) for _ in range(k)]
+        generators = [generator_class.remote(ps_actor.actor_name(run_id), wire, shards) for _ in range(k)]
         pids = ray.get([g.pid.remote() for g in generators])
         server_pids = [status.server_pid, *(shard["pid"] for shard in status.shards)]  # the shards' CPU counts too
         runs = [g.run.remote(list(range(i, n, k)), cycle_s, WARMUP_S + seconds) for i, g in enumerate(generators)]

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aec_dist.config import Config, build_parser, config_from_args
+from aec_dist.config import Config
+from aec_dist.flags import build_parser, config_from_args
 from aec_dist.interfaces import CURVE_BLOCK
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.trainer import Trainer

@@ -166,3 +166,21 @@ class Durability:
             return f"the last checkpoint's copy did not finish within {CLOSE_UPLOAD_S:.0f} s"
         copy_error = self.last.get("error", "")  # (the last checkpoint's upload, if it failed)
         return self.syncer.error or (copy_error if "not copied" in copy_error else "")
+
+
+def restore_source(ckpt_path: Path, run_id: str, resume: str, layout: list
+                   ) -> tuple[Path | None, checkpoint.Checkpoint | None]:
+    """What to continue from, loaded once: this run's own checkpoint (after a crash), else
+    the --resume one, else (None, None). A checkpoint in the run directory that cannot be
+    read (corrupt, a failing disk, no memory to load it) raises CheckpointError: taking it
+    for another run's and starting over would silently lose the run's progress; so does
+    one written by a different network."""
+    if ckpt_path.is_file():
+        own = checkpoint.load(ckpt_path)
+        if own.run_id == run_id:
+            checkpoint.check_layout(own.layout, layout, ckpt_path)
+            return ckpt_path, own
+    if not resume:
+        return None, None
+    path = checkpoint.resolve(resume)
+    return path, checkpoint.load(path, expected_layout=layout)

@@ -20,11 +20,9 @@ be taken for another run's and the run started over.
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import time
 import uuid
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -33,28 +31,26 @@ import ray
 
 from aec_dist.config import Config
 from aec_dist.interfaces import (
-    CheckpointInfo,
     DropReason,
     Push,
     PushRecord,
     PushReply,
-    Staleness,
     Status,
-    TestErrors,
     TestRecord,
-    Throughput,
     WeightsTag,
 )
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet, init_weights
 from aec_dist.learner.optimiser import Adam, lr_factor_at
 from aec_dist.param_server import appliers
+from aec_dist.param_server.actor import restarted_by_ray
 from aec_dist.param_server.appliers import Settle
-from aec_dist.param_server.durability import Durability, Snapshot
+from aec_dist.param_server.durability import Durability, Snapshot, restore_source
 from aec_dist.param_server.mirrors import Mirrors
 from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import StalenessBound
 from aec_dist.param_server.recorder import Recorder, merged_curve
+from aec_dist.param_server.status import RateWindow, assemble_status, budget_reached
 from aec_dist.param_server.workers import WorkerTable
 from aec_dist.sim.perturb import Schedule
 
@@ -77,7 +73,7 @@ class ParameterServer:
         adam = Adam(net.sizes, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DropReason},
                          "restarts": 0, "resumed_at": 0}
-        restarted = _restarted_by_ray()
+        restarted = restarted_by_ray()
         source, ckpt = restore_source(self.ckpt_path, run_id, resume, self.layout)
         self.restored_from, averaged = str(source or ""), None
         self.restored_version = ckpt.version if ckpt is not None else 0
@@ -103,7 +99,7 @@ class ParameterServer:
         self.bound = StalenessBound(config.max_staleness, config.workers)  # follows the launcher's count
         self.schedule = Schedule(config.perturb)
         self.recent: collections.deque[dict] = collections.deque(maxlen=20)
-        self.rate_window: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=600)
+        self.rates = RateWindow()
         self.durability = Durability(config, run_id, self.layout, self.applier.state, restored=source is not None,
                                      version=self.version, restarted=restarted,
                                      continued=ckpt.run_id if ckpt is not None and ckpt.run_id != run_id else "")
@@ -174,12 +170,12 @@ class ParameterServer:
         elif self.mode.mirror_on_apply:  # (learner mode mirrored it when admitting it)
             self.mirrors.add(push.worker, push.magno, push.actions, push.rewards)
         self.recent.append(summary)
-        self.rate_window.append((now, self.counters["episodes"], self.counters["updates_applied"]))
+        self.rates.add(now, self.counters["episodes"], self.counters["updates_applied"])
 
     def _record(self, push: Push, reason: DropReason | None, staleness: int, summary: dict, now: float
                 ) -> PushRecord:
         """This push's log record (and, every checkpoint_every updates, the state to save after it)."""
-        rates, episodes = self._throughput(now), self.counters["episodes"]
+        rates, episodes = self.rates.rates(now), self.counters["episodes"]
         applied = reason is None
         values = {**summary, "perf/staleness": staleness, "perf/episodes_per_s": rates["episodes_per_s"],
                   "perf/updates_per_s": rates["updates_per_s"], "worker": push.worker, "version": self.version,
@@ -297,7 +293,7 @@ class ParameterServer:
         now = time.time()
         with self._lock:  # a consistent copy; the pushes change these
             copied = (dict(sorted(self.staleness_hist.items())), list(self.recent), dict(self.counters), self.version,
-                      self.workers.view(now), self._throughput(now), self.bound())
+                      self.workers.view(now), self.rates.rates(now), self.bound())
         return assemble_status(self, now, *copied)
 
     @ray.method(concurrency_group="control")
@@ -307,129 +303,9 @@ class ParameterServer:
         history = self.recorder.snapshot()  # (the tests capped as the losses are: the newest max_points)
         return {"tests": history["tests"][-max_points:], "losses": merged_curve(history["losses"], max_points)}
 
-    def _throughput(self, now: float, window_s: float = 30.0) -> dict[str, float]:
-        points = [p for p in self.rate_window if now - p[0] <= window_s]
-        if len(points) < 2 or points[-1][0] <= points[0][0]:
-            return {"episodes_per_s": 0.0, "updates_per_s": 0.0}
-        dt = points[-1][0] - points[0][0]
-        return {"episodes_per_s": (points[-1][1] - points[0][1]) / dt,
-                "updates_per_s": (points[-1][2] - points[0][2]) / dt}
-
     @ray.method(concurrency_group="control")
     def close(self) -> str:
         """Flush and close the logs, then the last copy to --storage; returns why that copy
         failed ("" if it did not)."""
         self.recorder.close()
         return self.durability.close()
-
-
-WRITER_STUCK_S = 300.0
-"""One log record or checkpoint holding the writer this long is a writer error: the run stops."""
-UPLOAD_STUCK_S = 900.0
-"""One checkpoint copy to --storage taking this long is a writer error too (a hung storage)."""
-
-
-def budget_reached(config: Config, episodes: int) -> bool:
-    """Whether the run's --episodes are done (0: no budget, it runs until stopped)."""
-    return bool(config.episodes and episodes >= config.episodes)
-
-
-def assemble_status(server: ParameterServer, now: float, hist: dict, recent: list, counters: dict, version: int,
-                    workers: dict, throughput: dict, bound: int) -> Status:
-    """The server's Status from what status() copied under its lock, and what needs none."""
-    history = server.recorder.snapshot()
-    total = sum(hist.values())
-    keys = {k for r in recent for k, v in r.items() if isinstance(v, (int, float))}
-    latest = {key: float(np.mean([r[key] for r in recent if key in r])) for key in sorted(keys)}
-    k = server.schedule.index_at(counters["episodes"])
-    shards = server.applier.status()["shards"]
-    config = server.config
-    done = budget_reached(config, counters["episodes"])
-    return Status(
-        run_id=server.run_id, state="done" if done else "stopping" if server.stop_requested else "running",
-        weight_version=version, updates_applied=counters["updates_applied"],
-        updates_dropped={r: counters[f"dropped_{r}"] for r in DropReason}, episodes=counters["episodes"],
-        episodes_target=config.episodes, workers=workers, throughput=Throughput(**throughput), latest=latest,
-        latest_test=TestErrors.from_record(history["tests"][-1] if history["tests"] else None),
-        latest_large_test=TestErrors.from_record(history["large_tests"][-1] if history["large_tests"] else None,
-                                                 "large_test"),
-        staleness=Staleness(mean=sum(s * v for s, v in hist.items()) / total if total else 0.0,
-                            max=max(hist) if hist else 0, bound=bound, histogram=hist),
-        last_checkpoint=CheckpointInfo(**server.durability.info()), updated_at=now,
-        server_incarnation=server.incarnation, server_restarts=counters["restarts"], server_node_id=server.node,
-        server_pid=os.getpid(), workers_target=server.bound.workers, writer_backlog=server.recorder.backlog(),
-        # Little's law: pushes waiting = their mean wait x the rate they are taken at
-        push_backlog=latest.get("perf/queue_s", 0.0) * throughput["updates_per_s"],
-        mode=server.mode.name, perturbation=server.schedule.state(k).text(),
-        perturbation_since=server.schedule.changes[k][0] if k >= 0 else 0, perturbation_index=k,
-        learner_device=server.applier.device_text() if server.mode.learner else "",
-        shard_versions=[shard["version"] for shard in shards], shards=shards,
-        writer_error=(server.recorder.error or server.recorder.stuck(WRITER_STUCK_S)
-                      or server.durability.stuck(UPLOAD_STUCK_S)),
-        view_error=server.recorder.view_error,
-        storage_error=server.durability.storage_error(), storage_lost=server.durability.ownership_lost(),
-        restored_from=server.restored_from,
-        counters={**counters, "checkpoints_superseded": server.recorder.superseded},
-        restored_version=server.restored_version,
-        log_gap=server.log_gap, started=server.started)
-
-
-def restore_source(ckpt_path: Path, run_id: str, resume: str, layout: list
-                   ) -> tuple[Path | None, checkpoint.Checkpoint | None]:
-    """What to continue from, loaded once: this run's own checkpoint (after a crash), else
-    the --resume one, else (None, None). A checkpoint in the run directory that cannot be
-    read (corrupt, a failing disk, no memory to load it) raises CheckpointError: taking it
-    for another run's and starting over would silently lose the run's progress; so does
-    one written by a different network."""
-    if ckpt_path.is_file():
-        own = checkpoint.load(ckpt_path)
-        if own.run_id == run_id:
-            checkpoint.check_layout(own.layout, layout, ckpt_path)
-            return ckpt_path, own
-    if not resume:
-        return None, None
-    path = checkpoint.resolve(resume)
-    return path, checkpoint.load(path, expected_layout=layout)
-
-
-def actor_name(run_id: str) -> str:
-    return f"aec-param-server-{run_id}"
-
-
-def _restarted_by_ray() -> bool:
-    """Whether Ray restarted this actor (False outside an actor, as in unit tests)."""
-    context = ray.get_runtime_context() if ray.is_initialized() else None
-    if not (context and context.get_actor_id()):
-        return False
-    with warnings.catch_warnings():  # Ray's property reads its own deprecated `actor_id` (Ray 2.61)
-        warnings.simplefilter("ignore")
-        return bool(context.was_current_actor_reconstructed)
-
-
-def learner_cpus(config: Config) -> int:
-    return mode_of(config).server_cpus(config)
-
-
-def learner_gpus(config: Config) -> int:
-    return mode_of(config).server_gpus(config)
-
-
-def create(config: Config, run_id: str, resume: str, node_id: str, background_writes: bool = True,
-           publish_interval_s: float | None = None, bundle: tuple | None = None):
-    """The named, restartable actor, pinned to the launcher's node (where the run
-    directory is), with no CPU reserved in gradients mode (applying Adam is a few ms per
-    update) and `torch_threads` CPUs in learner mode (it computes every update).
-    The pin is hard: Ray ignores a soft affinity for an actor that asks for no resources
-    and picks a random node (ray-project/ray#25360); if the launcher's node dies, the
-    launcher dies with it anyway. bundle=(placement group, index): the learner's CPUs are
-    that bundle of a reservation made by the caller (a sweep's trial) instead."""
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
-
-    actor_class = ray.remote(concurrency_groups={"grad": 1, "control": 4})(ParameterServer)
-    where = (PlacementGroupSchedulingStrategy(bundle[0], placement_group_bundle_index=bundle[1]) if bundle
-             else NodeAffinitySchedulingStrategy(node_id=node_id, soft=False))
-    return actor_class.options(
-        name=actor_name(run_id), num_cpus=learner_cpus(config), num_gpus=learner_gpus(config),
-        max_restarts=-1, max_task_retries=-1,
-        scheduling_strategy=where,
-    ).remote(config, run_id, resume, background_writes, publish_interval_s)

@@ -8,7 +8,7 @@ import socket
 from typing import Any
 
 from aec_dist.learner.precision import NATIVE_BF16_ENV
-from aec_dist.run.launcher import LaunchError
+from aec_dist.run.placement import LaunchError
 
 NAMESPACE = "aec_dist"
 """Ray namespace of every run's named actors (so other drivers and tools can find them)."""

@@ -15,7 +15,8 @@ from aec_dist.learner.networks import AECNet
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.run.console import Console
 from aec_dist.run.launcher import Launcher
-from aec_dist.status_service import TOKEN_FILE, GrpcError, StatusServer, is_loopback
+from aec_dist.status_service import GrpcError, StatusServer
+from aec_dist.tokens import TOKEN_FILE, is_loopback
 
 POLL_S = 1.0
 """How often the launcher refreshes the status (and the gRPC service's view of it)."""
@@ -81,7 +82,7 @@ def train(launcher: Launcher, console: Console, on_status=None) -> Outcome:
     a checkpoint if the server still answers, and RunFailed."""
     import ray
 
-    from aec_dist.run.launcher import LaunchError
+    from aec_dist.run.placement import LaunchError
     from aec_dist.run.state import CrashLoop
 
     config, run = launcher.config, launcher.run

@@ -14,12 +14,12 @@ from aec_dist.learner import checkpoint
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import check_staleness_bound
-from aec_dist.run.launcher import LaunchError
+from aec_dist.run.placement import LaunchError
 from aec_dist.run.resume import PATH_FIELDS, Continuation, absolute
 from aec_dist.sim.perturb import PerturbationError, Schedule
 from aec_dist.sim.stimuli import StimulusSet
-from aec_dist.status_service import choose_token, is_loopback
 from aec_dist.storage import RunStorage, check_uri, is_uri, local_path
+from aec_dist.tokens import choose_token, is_loopback
 
 
 def _overlaps(a: Path, b: Path) -> bool:

@@ -6,19 +6,18 @@ shows. Its state is a RunState (one lock, read by the gRPC service's threads).""
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import time
 import uuid
 from typing import Any
 
-from aec_dist.config import MAX_WORKERS, Config, ConfigError, worker_cpus
+from aec_dist.config import MAX_WORKERS, Config, ConfigError
 from aec_dist.interfaces import Status
 from aec_dist.learner.precision import resolve_precision
-from aec_dist.param_server.mirrors import mirror_bytes
 from aec_dist.param_server.modes import mode_of
 from aec_dist.param_server.policy import check_staleness_bound, staleness_bound, staleness_warning
 from aec_dist.run.evaluations import Evaluations
+from aec_dist.run.placement import LaunchError, check_capacity, check_memory, free_memory, node_resource, with_learner_device
 from aec_dist.run.pool import PlacementError, WorkerPool
 from aec_dist.run.resume import Continuation, write_run_json
 from aec_dist.run.state import RunState, ServerHealth, WorkerHealth
@@ -29,81 +28,8 @@ STATUS_TIMEOUT_S = 60.0
 CHECKPOINT_TIMEOUT_S = 120.0
 
 
-def node_resource(node_id: str, name: str) -> float:
-    """A node's total of one Ray resource (0 if it has none, or the node is gone)."""
-    import ray
-
-    return next((n["Resources"].get(name, 0) for n in ray.nodes() if n["NodeID"] == node_id), 0)
-
-
-class LaunchError(RuntimeError):
-    """The run cannot start: the message says why and what to do."""
-
-
 class ResizeError(ValueError):
     """A resize that cannot be done (bad count, no free CPU): the run goes on unchanged."""
-
-
-def check_memory(config: Config, workers: int, available_bytes: float) -> None:
-    """The parameter server mirrors every worker's replay buffer (learner mode: with its patches,
-    ~98 MB per worker at 1 000 transitions; gradients mode ~25 MB) and copies them into each
-    checkpoint's snapshot: refuse a count whose mirrors and that copy would take more than half
-    the server's node's free memory (a run that would be OOM-killed hours in, then at every restart)."""
-    mode = mode_of(config)
-    mirrors = workers * mirror_bytes(config.buffer_size, learner=mode.mirror_patches)
-    need = mirrors + workers * mirror_bytes(config.buffer_size, learner=False)  # + the snapshot's copy
-    if need > available_bytes / 2:
-        raise ConfigError(f"--workers {workers} with --buffer-size {config.buffer_size} keeps {need / 2**30:.1f} GiB "
-                          f"of replay buffers (mirrors and their checkpoint copy) on the parameter server's node, more "
-                          f"than half of its {available_bytes / 2**30:.1f} GiB free memory: use fewer workers or a "
-                          "smaller --buffer-size" + (", or --mode gradients" if mode.learner else ""))
-
-
-def free_memory() -> float:
-    """This node's memory available now (MemAvailable; the parameter server runs on the launcher's node)."""
-    try:
-        for line in open("/proc/meminfo"):
-            if line.startswith("MemAvailable:"):
-                return float(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-
-
-def with_learner_device(config: Config, node_gpus: float | None = None) -> Config:
-    """Learner mode's device, resolved: the learner runs on the launcher's node (where the
-    run directory is), so "auto" is cuda where this node has a GPU and this torch sees
-    CUDA, else cpu; "cuda" on a node without either is refused. node_gpus: this node's
-    GPUs (default: Ray's count for it)."""
-    if not mode_of(config).learner or config.learner_device == "cpu":
-        return config
-    import torch
-
-    if node_gpus is None:
-        import ray
-
-        node = ray.get_runtime_context().get_node_id()
-        node_gpus = node_resource(node, "GPU")
-    cuda = torch.cuda.is_available()
-    if config.learner_device == "cuda" and not (node_gpus >= 1 and cuda):
-        raise LaunchError("--learner-device cuda: " + (
-            "this node has no GPU in Ray (the learner runs on the launcher's node: launch from a GPU node)"
-            if node_gpus < 1 else f"torch {torch.__version__} sees no CUDA device (a CPU-only build?)"))
-    return config.replace(learner_device="cuda" if node_gpus >= 1 and cuda else "cpu")
-
-
-def check_capacity(cfg: Config, cpus: float) -> None:
-    """LaunchError if the cluster's CPUs cannot hold the workers (and the learner) now and the
-    run does not wait for nodes to join (--wait-for-nodes)."""
-    from aec_dist.param_server import server
-
-    learner = server.learner_cpus(cfg)
-    each = worker_cpus(cfg.cpus_per_worker)
-    if cpus < cfg.workers * each + learner - 1e-9 and not cfg.wait_for_nodes:
-        raise LaunchError(f"cannot place {cfg.workers} workers" + (f" and a {learner}-CPU learner" if learner else "")
-                          + f": the cluster has {cpus:g} CPUs and each worker needs {each:g} (start more nodes, "
-                          f"use --workers {max(1, int((cpus - learner) / each))}, share cores with "
-                          f"--cpus-per-worker, or on an autoscaling cluster --wait-for-nodes)")
 
 
 class Launcher:
@@ -132,7 +58,7 @@ class Launcher:
     def start(self) -> None:
         import ray
 
-        from aec_dist.param_server import server
+        from aec_dist.param_server import actor
 
         if self.reserved is None:  # (a sweep resolves its trials' device when it reserves their resources)
             self.config = with_learner_device(self.config)
@@ -140,27 +66,27 @@ class Launcher:
         cfg = self.config
         if self.reserved is None:
             check_capacity(cfg, ray.cluster_resources().get("CPU", 0))
-        learner = server.learner_cpus(cfg)
+        learner = mode_of(cfg).server_cpus(cfg)
         node = ray.get_runtime_context().get_node_id()
         try:
             check_memory(cfg, cfg.workers, free_memory())
         except ConfigError as e:
             raise LaunchError(str(e)) from None
-        name = server.actor_name(self.run_id)
+        name = actor.actor_name(self.run_id)
         self.pool = WorkerPool(cfg, name, self.run_id, self.reserved)
         try:
             if not learner:
                 self.pool.place()
             write_run_json(cfg, self.run_id, self.continuation, resolve_precision(cfg.precision), self.command)
             # in learner mode the server takes its CPUs on this node (the run directory's) first
-            self.server = server.create(cfg, self.run_id, cfg.resume, node,
+            self.server = actor.create(cfg, self.run_id, cfg.resume, node,
                                         bundle=(self.reserved, cfg.workers) if learner and self.reserved else None)
             try:
                 status = ray.get(self.server.status.remote(), timeout=STATUS_TIMEOUT_S if not learner
                                  else max(STATUS_TIMEOUT_S, cfg.placement_timeout_s))
             except ray.exceptions.GetTimeoutError:
                 raise LaunchError(f"the learner could not start: it needs {learner} free CPU(s)"
-                                  + (" and a free GPU" if server.learner_gpus(cfg) else "")
+                                  + (" and a free GPU" if mode_of(cfg).server_gpus(cfg) else "")
                                   + " on the launcher's node, where the run directory is") from None
             if learner:
                 self.pool.place()

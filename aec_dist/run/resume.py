@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aec_dist.config import OPERATIONAL, REDACTED, Config, ConfigError, parse_value
+from aec_dist.config import OPERATIONAL, REDACTED, Config, ConfigError
+from aec_dist.flags import parse_value
 from aec_dist.learner import checkpoint
 from aec_dist.sim.stimuli import absolute_spec
 from aec_dist.storage import CHECKPOINT, RunStorage, StorageError, check_uri, is_uri
@@ -289,7 +290,7 @@ def commit() -> str:
 
 def markdown() -> str:
     """docs/operations.md's table: every field, what a continuation does with it."""
-    from aec_dist.config import field_docs
+    from aec_dist.flags import field_docs
 
     docs = field_docs()
     lines = ["| field | on `--resume` | meaning |", "|---|---|---|"]

@@ -11,6 +11,7 @@ from pathlib import Path
 from aec_dist.config import Config, worker_cpus
 from aec_dist.hardware import machine
 from aec_dist.interfaces import Status
+from aec_dist.param_server.modes import mode_of
 from aec_dist.report.sweep import TRIAL_FILE
 from aec_dist.run.console import Console
 from aec_dist.run.driver import RunFailed, grpc_host, serve_status, train
@@ -18,7 +19,7 @@ from aec_dist.run.inputs import RunDirLock, absolute_paths
 from aec_dist.run.launcher import Launcher
 from aec_dist.run.resume import Continuation
 from aec_dist.sim.head import JOINTS
-from aec_dist.status_service import resolve_token
+from aec_dist.tokens import resolve_token
 
 GRPC_ADDRESS_FILE = "grpc_address"
 STOP_FILE = "stop_requested"
@@ -35,9 +36,7 @@ def trial_config(base: Config, trial: dict, sweep_dir: Path) -> Config:
 
 
 def trial_cpus(config: Config) -> list[dict]:
-    from aec_dist.param_server import server
-
-    learner, gpus = server.learner_cpus(config), server.learner_gpus(config)
+    learner, gpus = mode_of(config).server_cpus(config), mode_of(config).server_gpus(config)
     return ([{"CPU": worker_cpus(config.cpus_per_worker)}] * config.workers
             + ([{"CPU": learner} | ({"GPU": gpus} if gpus else {})] if learner else []))
 

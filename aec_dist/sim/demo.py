@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aec_dist.config import build_parser, config_from_args
+from aec_dist.flags import build_parser, config_from_args
 from aec_dist.sim import BinocularHeadEnv, StimulusError
 
 

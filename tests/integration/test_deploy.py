@@ -11,7 +11,7 @@ import grpc
 import pytest
 import yaml
 
-from aec_dist.config import build_parser, config_from_args
+from aec_dist.flags import build_parser, config_from_args
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import (
     Cluster,

@@ -12,7 +12,7 @@ from aec_dist.learner.optimiser import lr_factor_at
 from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
-from aec_dist.run.launcher import LaunchError, with_learner_device
+from aec_dist.run.placement import LaunchError, with_learner_device
 from tests.ray_helpers import launch, tiny
 
 

@@ -97,12 +97,12 @@ def test_an_oversized_gradient_is_dropped_and_the_weights_stay_trainable(tmp_pat
     from aec_dist.config import Config
     from aec_dist.interfaces import Push
     from aec_dist.learner.networks import AECNet
-    from aec_dist.param_server import server as ps
+    from aec_dist.param_server import actor as ps_actor
 
     ray.init(address="local", num_cpus=1, include_dashboard=False, logging_level="ERROR", namespace="aec_dist_test")
     try:
         config = Config(run_dir=str(tmp_path / "run"), tensorboard=False)
-        actor = ps.create(config, "guard", "", ray.get_runtime_context().get_node_id())
+        actor = ps_actor.create(config, "guard", "", ray.get_runtime_context().get_node_id())
         n = AECNet().n_params
         empty = dict(magno=np.zeros((1, 2, 12, 32, 32), np.uint8), actions=np.zeros((1, 3), np.int64),
                      rewards=np.zeros((1, 3), np.float32))

@@ -21,7 +21,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
 from aec_dist.learner import checkpoint
-from aec_dist.status_service import resolve_token
+from aec_dist.tokens import resolve_token
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import attached_cluster, free_port, grpc_address, launch, start_launch, tiny, wait_for

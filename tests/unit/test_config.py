@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from aec_dist.config import Config, ConfigError, build_parser, config_from_args, field_docs
+from aec_dist.config import Config, ConfigError
+from aec_dist.flags import build_parser, config_from_args, field_docs
 
 
 def parse(argv):
@@ -65,7 +66,7 @@ def test_bad_flags_exit_with_a_clear_message(capsys):
 
 
 def test_help_is_grouped_by_the_dataclass_sections():
-    from aec_dist.config import field_groups
+    from aec_dist.flags import field_groups
 
     groups = field_groups()
     assert groups["seed"] == "run" and groups["reward"].startswith("learning") and groups["workers"].startswith(
@@ -125,10 +126,10 @@ def test_fractional_workers_ask_for_what_fits():
 def test_the_configuration_page_is_generated_from_the_current_dataclass():
     from pathlib import Path
 
-    from aec_dist.config import markdown
+    from aec_dist.flags import markdown
 
     page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
-    assert page.read_text() == markdown(), "docs/configuration.md is stale: python -m aec_dist.config > " \
+    assert page.read_text() == markdown(), "docs/configuration.md is stale: python -m aec_dist.flags > " \
                                            "docs/configuration.md"
 
 

@@ -23,7 +23,7 @@ def test_a_full_status_maps_to_the_message_field_by_field():
     """to_proto without Ray or a server: every kind of field (scalars, maps, nested and
     repeated messages) arrives, and an open read hides the private parts."""
     from aec_dist.interfaces import CheckpointInfo, JointTest, Staleness, Status, TestErrors, Throughput, WorkerStatus
-    from aec_dist.status_service import to_proto
+    from aec_dist.status_proto import to_proto
 
     joint = JointTest(mean=0.6, mean_4start=0.5, median=0.4, within_1=0.9, ci_lo=0.5, ci_hi=0.7)
     status = Status(run_id="r1", state="running", config={"run_dir": "/secret/run", "seed": 3, "grpc_token": "t"},

@@ -4,7 +4,8 @@ and the token rules."""
 import pytest
 
 from aec_dist.interfaces import CheckpointInfo, Status
-from aec_dist.status_service import TokenError, choose_token, redact, to_proto
+from aec_dist.status_proto import redact, to_proto
+from aec_dist.tokens import TokenError, choose_token
 
 
 def test_an_open_read_sees_no_path_or_uri_in_the_errors():
@@ -39,7 +40,7 @@ def test_a_given_token_shorter_than_16_bytes_is_refused(tmp_path, monkeypatch):
 
 def test_the_status_cli_refuses_to_send_a_token_in_plaintext_beyond_this_machine(tmp_path, capsys):
     from aec_dist import status
-    from aec_dist.status_service import is_loopback
+    from aec_dist.tokens import is_loopback
 
     token = tmp_path / "grpc_token"
     token.write_text("z" * 32 + "\n")

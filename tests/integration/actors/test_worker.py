@@ -8,7 +8,7 @@ import ray
 
 from aec_dist.actors.worker import SimulatorWorker
 from aec_dist.config import Config
-from aec_dist.param_server import server as ps
+from aec_dist.param_server import actor as ps_actor
 
 
 @pytest.fixture(scope="module")
@@ -21,9 +21,9 @@ def local_ray():
 def test_a_worker_plays_pushes_and_follows_the_servers_versions(local_ray, tmp_path):
     config = Config(run_dir=str(tmp_path / "run"), episodes=4, buffer_size=100, batch_size=10, tensorboard=False,
                     eval_stimuli=1, eval_large_stimuli=1)
-    server = ps.create(config, "worker-test", "", ray.get_runtime_context().get_node_id())
+    server = ps_actor.create(config, "worker-test", "", ray.get_runtime_context().get_node_id())
     try:
-        worker = SimulatorWorker(config, 0, ps.actor_name("worker-test"))
+        worker = SimulatorWorker(config, 0, ps_actor.actor_name("worker-test"))
         assert worker.weights.tag.version == 0  # the newest weights at start
         assert worker.run() == 4  # until the server's reply says the budget is reached
         status = ray.get(server.status.remote())

@@ -12,6 +12,7 @@ from aec_dist.interfaces import Push, WeightsTag
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet
 from aec_dist.logs import read_jsonl
+from aec_dist.param_server import actor as ps_actor
 from aec_dist.param_server import server as ps
 from tests.ray_helpers import wait_for
 
@@ -20,7 +21,7 @@ from tests.ray_helpers import wait_for
 def server(local_ray, tmp_path):
     config = Config(run_dir=str(tmp_path / "run"), max_staleness=2, buffer_size=100, batch_size=10,
                     checkpoint_every=1000, tensorboard=False)
-    actor = ps.create(config, "testrun", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
+    actor = ps_actor.create(config, "testrun", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
     yield actor, config
     ray.kill(actor, no_restart=True)
 
@@ -77,7 +78,7 @@ def test_weights_are_published_once_per_version(server):
 
 def test_versions_faster_than_a_put_are_published_at_intervals(local_ray, tmp_path):
     config = Config(run_dir=str(tmp_path / "run"), buffer_size=100, batch_size=10, tensorboard=False)
-    actor = ps.create(config, "throttled", "", ray.get_runtime_context().get_node_id(), publish_interval_s=3.0)
+    actor = ps_actor.create(config, "throttled", "", ray.get_runtime_context().get_node_id(), publish_interval_s=3.0)
     try:
         t0, r0 = ray.get(actor.latest.remote())
         push(actor, t0)
@@ -124,9 +125,9 @@ def test_the_perturbation_schedule_follows_the_servers_episode_count(local_ray, 
 
     config = Config(run_dir=str(tmp_path / "run"), buffer_size=100, batch_size=10, tensorboard=False,
                     perturb="2:vergence_gain=1.5,right_blur=1")
-    actor = ps.create(config, "perturbed", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
+    actor = ps_actor.create(config, "perturbed", "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
     try:
-        worker = SimulatorWorker(config, 0, ps.actor_name("perturbed"))  # as a worker starting now
+        worker = SimulatorWorker(config, 0, ps_actor.actor_name("perturbed"))  # as a worker starting now
         assert worker.env.perturbation == NOMINAL
         tag, _ = ray.get(actor.latest.remote())
         assert push(actor, tag).perturbation == -1
@@ -135,7 +136,7 @@ def test_the_perturbation_schedule_follows_the_servers_episode_count(local_ray, 
         s = ray.get(actor.status.remote())
         assert (s.perturbation_index, s.perturbation, s.perturbation_since) == (0, "vergence_gain=1.5,right_blur=1", 2)
         # a worker (re)starting now applies the state the run is in, from the server's count
-        restarted = SimulatorWorker(config, 1, ps.actor_name("perturbed"))
+        restarted = SimulatorWorker(config, 1, ps_actor.actor_name("perturbed"))
         assert restarted.env.perturbation == Perturbation(vergence_gain=1.5, right_blur=1.0)
         ray.get(actor.save_checkpoint.remote())  # the writer has written everything before it
         marks = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if "perturbation/index" in r]

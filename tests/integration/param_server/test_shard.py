@@ -11,7 +11,7 @@ from aec_dist.config import Config, ConfigError
 from aec_dist.interfaces import Push
 from aec_dist.learner import checkpoint
 from aec_dist.learner.networks import AECNet
-from aec_dist.param_server import server as ps
+from aec_dist.param_server import actor as ps_actor
 from aec_dist.param_server.shard import network_parts, shard_spans
 from aec_dist.param_server.wire import fetch_weights
 
@@ -45,7 +45,7 @@ def test_spans_are_whole_network_parts_covering_the_weights():
 def _server(tmp_path, name, shards):
     config = Config(run_dir=str(tmp_path / name), max_staleness=20, checkpoint_every=1000, tensorboard=False,
                     shards=shards)
-    return ps.create(config, name, "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
+    return ps_actor.create(config, name, "", ray.get_runtime_context().get_node_id(), publish_interval_s=0.0)
 
 
 def _push(actor, base, grad, shards):

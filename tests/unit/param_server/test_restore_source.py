@@ -9,7 +9,7 @@ from aec_dist.config import Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.checkpoint import Checkpoint, CheckpointError
 from aec_dist.learner.networks import init_weights
-from aec_dist.param_server.server import restore_source
+from aec_dist.param_server.durability import restore_source
 
 
 @pytest.fixture()

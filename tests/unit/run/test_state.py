@@ -137,7 +137,7 @@ def test_slow_restarts_from_the_same_checkpoint_fail_the_run_and_so_does_the_res
 
 def test_a_size_the_servers_node_cannot_hold_is_refused_in_every_mode():
     from aec_dist.config import Config, ConfigError
-    from aec_dist.run.launcher import check_memory, free_memory
+    from aec_dist.run.placement import check_memory, free_memory
 
     check_memory(Config(mode="learner"), 2, available_bytes=8 * 2**30)  # ~0.2 GB of mirrors: fine
     with pytest.raises(ConfigError, match=r"keeps 11\.6 GiB of replay buffers .* more than half of its 8\.0 GiB free "
