@@ -181,7 +181,7 @@ def tuner(sweep_dir: Path, spec: dict, restore: bool):
                                     trial_dirname_creator=lambda t: t.config["trial"]))
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser():
     fields = [f.name for f in dataclasses.fields(Config) if f.name not in PER_TRIAL]
     parser = build_parser("python -m aec_dist.sweep", __doc__.strip().splitlines()[0], fields)
     sweep = parser.add_argument_group("sweep")
@@ -204,6 +204,11 @@ def main(argv: list[str] | None = None) -> int:
                        help="continue an interrupted sweep with its own settings (no other flag)")
     sweep.add_argument("--summary", default="", metavar="SWEEP_DIR",
                        help="only rewrite the summary and report of a sweep from its trials so far (no training)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
     if args.summary:
         if not (Path(args.summary) / SWEEP_FILE).is_file():
@@ -227,30 +232,37 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     try:
-        try:  # the trials' learner device, resolved here: their reservations hold the GPU
-            base = with_learner_device(base)
-        except LaunchError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        spec = {**spec, "base": base.persistable()}
-        need = max(sum(b["CPU"] for b in trial_cpus(base.replace(**t["overrides"]))) for t in spec["trials"])
-        cpus = ray.cluster_resources().get("CPU", 0)
-        if cpus < need and not base.wait_for_nodes:
-            print(f"error: a trial needs {need:g} CPUs and the cluster has {cpus:g} (fewer --workers, more nodes, or "
-                  "--wait-for-nodes on an autoscaling cluster)", file=sys.stderr)
-            return 2
-        print(f"aec_dist sweep: {how}; {cpus:g} CPUs; {len(spec['trials'])} trials of {need:g} CPUs in {sweep_dir}"
-              + (f"; Ray dashboard http://{dashboard}" if dashboard else ""), flush=True)
-        # (a sweep stopped before Tune first saved its state starts its trials afresh)
-        with stopping_trials_gracefully(sweep_dir):
-            grid = tuner(sweep_dir, spec, restore=(sweep_dir / "tune").is_dir()).fit()
-        summary = write_summary(sweep_dir)
+        return _sweep(sweep_dir, spec, base, how, dashboard)
     except KeyboardInterrupt:
         print(f"aec_dist sweep: interrupted; continue with: python -m aec_dist.sweep --resume {sweep_dir}",
               file=sys.stderr, flush=True)
         return 130
     finally:
         ray.shutdown()
+
+
+def _sweep(sweep_dir: Path, spec: dict, base: Config, how: str, dashboard: str) -> int:
+    """The sweep on the connected cluster: its trials on Tune, then the summary."""
+    import ray
+
+    try:  # the trials' learner device, resolved here: their reservations hold the GPU
+        base = with_learner_device(base)
+    except LaunchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    spec = {**spec, "base": base.persistable()}
+    need = max(sum(b["CPU"] for b in trial_cpus(base.replace(**t["overrides"]))) for t in spec["trials"])
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if cpus < need and not base.wait_for_nodes:
+        print(f"error: a trial needs {need:g} CPUs and the cluster has {cpus:g} (fewer --workers, more nodes, or "
+              "--wait-for-nodes on an autoscaling cluster)", file=sys.stderr)
+        return 2
+    print(f"aec_dist sweep: {how}; {cpus:g} CPUs; {len(spec['trials'])} trials of {need:g} CPUs in {sweep_dir}"
+          + (f"; Ray dashboard http://{dashboard}" if dashboard else ""), flush=True)
+    # (a sweep stopped before Tune first saved its state starts its trials afresh)
+    with stopping_trials_gracefully(sweep_dir):
+        grid = tuner(sweep_dir, spec, restore=(sweep_dir / "tune").is_dir()).fit()
+    summary = write_summary(sweep_dir)
     print(table(summary))
     done = sum(t["finished"] for t in summary["trials"])
     print(f"{done} of {len(summary['trials'])} trials finished; summary {sweep_dir / 'summary.json'}, report "

@@ -31,17 +31,32 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
     import matplotlib
 
     matplotlib.use("Agg")
+    figures: dict[str, str] = {}
+    for figure in (reconstruction_vs_error, reconstruction_by_scale, policy, behaviour):
+        figure(results, out, figures)
+    if curves:
+        training_curves(curves, out, figures)
+    return figures
+
+
+def _grid(rows: int, height: float, **kwargs):
+    """A figure of `rows` x 3 joints' axes (one column per joint)."""
     import matplotlib.pyplot as plt
 
-    figures: dict[str, str] = {}
-    controlled, random = results["controlled"], results["random_controlled"]
-    errors = np.array(controlled["errors"])
+    return plt.subplots(rows, 3, figsize=(15, height), layout="constrained", **kwargs)
 
+
+def _trained_and_random(results: dict):
+    return ((results["controlled"], "trained"), (results["random_controlled"], "random weights"))
+
+
+def reconstruction_vs_error(results: dict, out: Path, figures: dict) -> None:
     # Trained weights on top, random weights below, each on its own scale: the random
     # level (~0.35) would flatten the trained V-shapes (~0.01) on a shared axis.
-    fig, axes = plt.subplots(2, 3, figsize=(15, 7), layout="constrained")
+    errors = np.array(results["controlled"]["errors"])
+    fig, axes = _grid(2, 7)
     for col, j in enumerate(JOINTS):
-        for row, (data, label) in enumerate(((controlled, "trained"), (random, "random weights"))):
+        for row, (data, label) in enumerate(_trained_and_random(results)):
             ax = axes[row, col]
             recon = np.array(data[j]["recon"])
             for curve in recon:
@@ -55,9 +70,12 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
           "Reconstruction error (mean of both scales) against each joint's error, one blue curve per test "
           "stimulus, their mean in red; top: the trained autoencoders (V-shaped), bottom: random weights (flat).")
 
-    fig, axes = plt.subplots(2, 3, figsize=(15, 7), layout="constrained")
+
+def reconstruction_by_scale(results: dict, out: Path, figures: dict) -> None:
+    errors = np.array(results["controlled"]["errors"])
+    fig, axes = _grid(2, 7)
     for col, j in enumerate(JOINTS):
-        for row, (data, label) in enumerate(((controlled, "trained"), (random, "random weights"))):
+        for row, (data, label) in enumerate(_trained_and_random(results)):
             ax = axes[row, col]
             for scale, style in (("fine", "-"), ("coarse", "--")):
                 ax.plot(errors, np.array(data[j][f"recon_{scale}"]).mean(axis=0), style, label=f"{scale} scale")
@@ -69,10 +87,14 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
           "Mean reconstruction error of each scale (fine: 9 deg, coarse: 27 deg) against each joint's error; "
           "top: trained, bottom: random weights.")
 
-    policy = policy_probabilities(controlled)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+
+def policy(results: dict, out: Path, figures: dict) -> None:
+    controlled = results["controlled"]
+    errors = np.array(controlled["errors"])
+    probabilities = policy_probabilities(controlled)
+    fig, axes = _grid(1, 4)
     for ax, j in zip(axes, JOINTS):
-        image = ax.imshow(np.array(policy[j]), origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=1,
+        image = ax.imshow(np.array(probabilities[j]), origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=1,
                           extent=[errors[0] - 0.25, errors[-1] + 0.25, -0.5, len(ACTIONS) - 0.5])
         ax.set_yticks(range(len(ACTIONS)), [f"{a:g}" for a in ACTIONS])
         ax.set_xlabel(f"{j} error ({UNITS[j]})")
@@ -83,12 +105,16 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
           "Policy: probability of each action against the joint's error (greedy action counted over the test "
           "stimuli); a diagonal means the error is compensated.")
 
-    behaviour = results["behaviour"]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4), layout="constrained")
+
+def behaviour(results: dict, out: Path, figures: dict) -> None:
+    import matplotlib
+
+    data = results["behaviour"]
+    fig, axes = _grid(1, 4)
     for ax, j in zip(axes, JOINTS):
-        traj = np.array(behaviour["trajectories"][j])  # (starts, stimuli, iterations + 1)
+        traj = np.array(data["trajectories"][j])  # (starts, stimuli, iterations + 1)
         t = np.arange(traj.shape[2])
-        for s, start in enumerate(behaviour["starts"]):
+        for s, start in enumerate(data["starts"]):
             ax.plot(t, traj[s].mean(axis=0), lw=0.7, color=matplotlib.colormaps["coolwarm"]((start + 4) / 8))
         absolute = np.abs(traj).reshape(-1, traj.shape[2])
         mean, std = absolute.mean(axis=0), absolute.std(axis=0)
@@ -102,51 +128,54 @@ def draw(results: dict, curves: dict, out: Path) -> dict[str, str]:
     _save(fig, out / "behaviour.png", figures,
           "Behaviour: each joint's error over 20 greedy iterations from every start in [-4, 4] (step 0.5; thin "
           "lines: mean per start, blue negative to red positive), mean absolute error +- std in black."
-          + joint_limit_note(behaviour))
+          + joint_limit_note(data))
 
-    if curves:
-        fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex=True, layout="constrained")
-        for reward, c in curves.items():
-            for col, j in enumerate(JOINTS):
-                for row, kind in enumerate(("train", "test")):
-                    x, m, s = (np.array(c[f"{kind}_episode"]), np.array(c[f"{kind}_{j}_mean"]),
-                               np.array(c[f"{kind}_{j}_std"]))
-                    if not len(x):
-                        continue
-                    ax = axes[row, col]
-                    (line,) = ax.plot(x, m, label=f'reward "{reward}" ({len(c["runs"])} run(s))')
-                    run = c["runs"][0]
-                    if kind == "test" and len(c["runs"]) == 1 and f"test_{j}_ci_lo" in run:  # one run: its interval
-                        ax.fill_between(x, run[f"test_{j}_ci_lo"], run[f"test_{j}_ci_hi"], alpha=0.2,
-                                        color=line.get_color())
-                    else:  # several: the spread over runs
-                        ax.fill_between(x, np.maximum(m - s, 1e-3), m + s, alpha=0.2, color=line.get_color())
-                    if kind == "test":
-                        for r in c["runs"]:
-                            if r.get("large_episode"):
-                                lo = np.array(r[f"large_{j}"]) - np.array(r[f"large_{j}_ci_lo"])
-                                hi = np.array(r[f"large_{j}_ci_hi"]) - np.array(r[f"large_{j}"])
-                                ax.errorbar(r["large_episode"], r[f"large_{j}"], yerr=[lo, hi], fmt="s", ms=4,
-                                            color=line.get_color(), capsize=3)
-                    ax.set_yscale("log")
-                    ax.axhline(1.0, color="k", lw=0.6, ls="--")
-                    for step, text in c["perturbations"]:  # --perturb changes, marked where they took effect
-                        ax.axvline(step, color="tab:red", lw=0.8, ls=":")
-                        if row == 0:
-                            ax.annotate(text, (step, 1), xycoords=("data", "axes fraction"), fontsize=6,
-                                        color="tab:red", rotation=90, va="top", ha="right")
-                    ax.set_ylabel(f"{j} {'end-of-episode error (eps-greedy)' if kind == 'train' else 'test error'}"
-                                  f"\n({UNITS[j]})", fontsize=8)
-        for ax in axes[1]:
-            ax.set_xlabel("episode")
-        axes[0, 0].legend(fontsize=8)
-        _save(fig, out / "training_curves.png", figures,
-              "Training: top, the absolute error at the end of each episode under epsilon-greedy (means over "
-              f"{CURVE_BLOCK} episodes); bottom, the test error (the paper's 16 starts x the periodic test's "
-              "stimuli), with its 90 % bootstrap interval over stimuli for one run or the spread over runs of each "
-              "reward, and the large tests as squares with their intervals. Dotted red lines: --perturb changes of "
-              "the head, at the episode they took effect.")
-    return figures
+
+def training_curves(curves: dict, out: Path, figures: dict) -> None:
+    fig, axes = _grid(2, 7, sharex=True)
+    for reward, c in curves.items():
+        for col, j in enumerate(JOINTS):
+            for row, kind in enumerate(("train", "test")):
+                _curve(axes[row, col], c, reward, j, kind, label_perturbations=row == 0)
+    for ax in axes[1]:
+        ax.set_xlabel("episode")
+    axes[0, 0].legend(fontsize=8)
+    _save(fig, out / "training_curves.png", figures,
+          "Training: top, the absolute error at the end of each episode under epsilon-greedy (means over "
+          f"{CURVE_BLOCK} episodes); bottom, the test error (the paper's 16 starts x the periodic test's "
+          "stimuli), with its 90 % bootstrap interval over stimuli for one run or the spread over runs of each "
+          "reward, and the large tests as squares with their intervals. Dotted red lines: --perturb changes of "
+          "the head, at the episode they took effect.")
+
+
+def _curve(ax, c: dict, reward: str, j: str, kind: str, label_perturbations: bool) -> None:
+    """One reward's training or test curve of one joint: its spread (one run: its interval), its
+    large tests, the --perturb changes."""
+    x, m, s = np.array(c[f"{kind}_episode"]), np.array(c[f"{kind}_{j}_mean"]), np.array(c[f"{kind}_{j}_std"])
+    if not len(x):
+        return
+    (line,) = ax.plot(x, m, label=f'reward "{reward}" ({len(c["runs"])} run(s))')
+    run = c["runs"][0]
+    if kind == "test" and len(c["runs"]) == 1 and f"test_{j}_ci_lo" in run:  # one run: its interval
+        ax.fill_between(x, run[f"test_{j}_ci_lo"], run[f"test_{j}_ci_hi"], alpha=0.2, color=line.get_color())
+    else:  # several: the spread over runs
+        ax.fill_between(x, np.maximum(m - s, 1e-3), m + s, alpha=0.2, color=line.get_color())
+    if kind == "test":
+        for r in c["runs"]:
+            if r.get("large_episode"):
+                lo = np.array(r[f"large_{j}"]) - np.array(r[f"large_{j}_ci_lo"])
+                hi = np.array(r[f"large_{j}_ci_hi"]) - np.array(r[f"large_{j}"])
+                ax.errorbar(r["large_episode"], r[f"large_{j}"], yerr=[lo, hi], fmt="s", ms=4,
+                            color=line.get_color(), capsize=3)
+    ax.set_yscale("log")
+    ax.axhline(1.0, color="k", lw=0.6, ls="--")
+    for step, text in c["perturbations"]:  # --perturb changes, marked where they took effect
+        ax.axvline(step, color="tab:red", lw=0.8, ls=":")
+        if label_perturbations:
+            ax.annotate(text, (step, 1), xycoords=("data", "axes fraction"), fontsize=6,
+                        color="tab:red", rotation=90, va="top", ha="right")
+    ax.set_ylabel(f"{j} {'end-of-episode error (eps-greedy)' if kind == 'train' else 'test error'}\n({UNITS[j]})",
+                  fontsize=8)
 
 
 def _save(fig, path: Path, figures: dict, caption: str) -> None:
