@@ -164,12 +164,20 @@ def table(summary: dict) -> str:
             rows.append(f"| {reward} | {', '.join(map(str, summary[reward]['seeds']))} | {f(summary[reward]['final_large'])} |")
     rows += ["", "| target (reward new) | met | numbers |", "|---|---|---|"]
     for t in summary["targets"]:
-        rows.append(f"| {t['target']} | {'yes' if t['met'] else 'no'} | `{json.dumps(t['numbers'], default=_round)}` |")
+        target = t["target"].replace("|", "\\|")
+        rows.append(f"| {target} | {'yes' if t['met'] else 'no'} | `{json.dumps(t['numbers'], default=_round)}` |")
     return "\n".join(rows) + "\n"
 
 
 def _round(x):
     return round(float(x), 3)
+
+
+def trailing_mean(values: list[float], k: int = 10) -> np.ndarray:
+    """Each point the mean of itself and the k - 1 before it (fewer at the start)."""
+    c = np.cumsum(np.concatenate([[0.0], values]))
+    i = np.arange(1, len(values) + 1)
+    return (c[i] - c[np.maximum(0, i - k)]) / np.minimum(i, k)
 
 
 def figures(summary: dict, trials: list[dict], out: Path) -> None:
@@ -182,10 +190,10 @@ def figures(summary: dict, trials: list[dict], out: Path) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8), sharex=True, layout="constrained")
     for reward, ts in groups.items():
         for col, j in enumerate(JOINTS):
-            # training error: 50-episode block means, smoothed over 10 blocks (500 episodes), mean +- sd over seeds
+            # training error: 50-episode block means, a trailing mean over 10 blocks (500 episodes), mean +- sd
             n = min(len(t["curves"]["train_episode"]) for t in ts)
             x = np.array(ts[0]["curves"]["train_episode"][:n])
-            y = np.array([np.convolve(t["curves"][f"train_{j}"][:n], np.ones(10) / 10, mode="same") for t in ts])
+            y = np.array([trailing_mean(t["curves"][f"train_{j}"][:n]) for t in ts])
             (line,) = axes[0, col].plot(x, y.mean(0), label=f"{reward} ({len(ts)} seeds)")
             axes[0, col].fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=line.get_color(), alpha=0.15)
             s = summary[reward]
