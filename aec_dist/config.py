@@ -83,6 +83,8 @@ class Config:
     """Perturbations "EPISODE:field=value,...;..." (e.g. "5000:vergence_gain=1.5,right_blur=1"): see sim/perturb.py."""
 
     # --- learning (SPEC §6-§7) ---
+    network: str = "spec"
+    """The networks by name (learner/networks.py NETWORKS): spec (SPEC §6), deeper (one more hidden layer; autograd)."""
     reward: Literal["new", "old"] = "new"
     """Intrinsic reward: "new" = C*(l_t - l_t+1) (improvement), "old" = -C*l_t+1."""
     reward_scale: float = 600.0

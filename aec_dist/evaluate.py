@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 from aec_dist.learner import checkpoint
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import make_network
 from aec_dist.report.animations import animate
 from aec_dist.report.curves import training_curves
 from aec_dist.report.figures import draw
@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="leave out the behaviour GIFs (a third of the report's time on few stimuli)")
     args = parser.parse_args(argv)
     try:
-        ckpt = checkpoint.load(args.source, expected_layout=AECNet().layout)
+        ckpt = checkpoint.load(args.source)
+        checkpoint.check_layout(ckpt.layout, make_network(ckpt.config.network).layout, args.source)
         config = ckpt.config.replace(tensorboard=False)
         if args.stimuli is not None:
             StimulusSet(args.stimuli)  # a bad folder fails now, naming the problem

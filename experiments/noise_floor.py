@@ -28,7 +28,7 @@ import numpy as np
 
 from aec_dist.learner import checkpoint, evaluation
 from aec_dist.learner.agent import Agent
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import make_network
 from aec_dist.logs import read_jsonl
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
@@ -121,7 +121,7 @@ def main() -> None:
     weights, kind = ckpt.tested_weights(raw=args.weights == "raw")
     config = ckpt.config.replace(eval_large_stimuli=max(args.stimuli, ckpt.config.eval_stimuli), tensorboard=False)
     env = BinocularHeadEnv(config)
-    net = AECNet()
+    net = make_network(ckpt.config.network)
     net.set_flat(weights)
     start = time.time()
     last = [0.0]

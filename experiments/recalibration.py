@@ -56,12 +56,12 @@ def static_test_error(run_dir: Path, perturbation: str) -> dict[str, float]:
     from aec_dist.learner import checkpoint
     from aec_dist.learner.agent import Agent
     from aec_dist.learner.evaluation import test_error
-    from aec_dist.learner.networks import AECNet
+    from aec_dist.learner.networks import make_network
     from aec_dist.sim.env import BinocularHeadEnv
     from aec_dist.sim.perturb import Schedule
 
     ckpt = checkpoint.load(run_dir)
-    net = AECNet()
+    net = make_network(ckpt.config.network)
     net.set_flat(ckpt.weights)
     env = BinocularHeadEnv(Config(seed=ckpt.config.seed))
     env.set_perturbation(Schedule(f"0:{perturbation}").at(0) if perturbation else Schedule().at(0))

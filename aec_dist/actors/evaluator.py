@@ -27,7 +27,7 @@ from aec_dist.learner.evaluation import (
     split_stimuli,
     test_runs,
 )
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import make_network
 from aec_dist.param_server.wire import FETCH_LOST, fetch_weights
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.perturb import Schedule
@@ -42,7 +42,7 @@ class Evaluator:
         self.config, self.server = config, ray.get_actor(server_name)
         self.env = BinocularHeadEnv(config, frame_cache=EVAL_FRAME_CACHE)
         self.schedule = Schedule(config.perturb)
-        self.net = AECNet()
+        self.net = make_network(config.network)
         self.agent = Agent(self.net)
 
     def evaluate(self, large: bool = False) -> dict:

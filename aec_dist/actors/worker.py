@@ -30,7 +30,7 @@ import torch
 from aec_dist.config import Config, worker_cpus
 from aec_dist.interfaces import Push, PushReply, WeightsTag
 from aec_dist.learner.agent import Agent, play_episode, worker_rng
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import make_network
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
 from aec_dist.param_server.modes import mode_of
@@ -49,7 +49,7 @@ class SimulatorWorker:
         self.config, self.index = config, index
         self.server = ray.get_actor(server_name)
         self.env = BinocularHeadEnv(config)
-        self.net = AECNet()
+        self.net = make_network(config.network)
         self.agent = Agent(self.net)
         self.mode = mode_of(config)
         self.spans = shard_spans(self.mode.shards, self.net) if self.mode.shards > 1 else []  # a slice each

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import AECNet, make_network
 from aec_dist.learner.update import autoencode, pathway_loss, q_values
 from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import JOINTS
@@ -40,9 +40,9 @@ class Agent:
         self.net = net
 
     @classmethod
-    def from_weights(cls, flat: np.ndarray) -> Agent:
-        """An agent acting with flat weights in AECNet's layout (a checkpoint's, a test's)."""
-        net = AECNet()
+    def from_weights(cls, flat: np.ndarray, network: str = "spec") -> Agent:
+        """An agent acting with flat weights in the named network's layout (a checkpoint's, a test's)."""
+        net = make_network(network)
         net.set_flat(flat)
         return cls(net)
 

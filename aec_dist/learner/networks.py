@@ -120,7 +120,33 @@ class Weights:
     flat: np.ndarray
 
 
-def init_weights(seed: int) -> tuple[AECNet, Weights]:
+class DeeperAutoencoder(PatchAutoencoder):
+    """SPEC §6's autoencoder with a second hidden layer (hidden -> hidden, LeakyReLU): a second
+    network to choose by --network (docs/custom_networks.md); the fused kernel does not compute
+    it, autograd does."""
+
+    def __init__(self, pathway: str):
+        super().__init__(CHANNELS[pathway], HIDDEN[pathway], CODE[pathway])
+        self.enc_more = nn.Linear(HIDDEN[pathway], HIDDEN[pathway])  # registered last: its parameters come after dec's
+
+    def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        code = self.act(self.enc2(self.act(self.enc_more(self.act(self.enc1(p))))))
+        return code, self.dec(code)
+
+
+NETWORKS: dict[str, Callable[[str], nn.Module]] = {"spec": spec_autoencoder, "deeper": DeeperAutoencoder}
+"""--network: each name's autoencoder builder (pathway -> module), the critics being SPEC §6's.
+A user's network is one more entry here (docs/custom_networks.md)."""
+
+
+def make_network(name: str = "spec") -> AECNet:
+    """The network --network names (ValueError for a name NETWORKS does not hold)."""
+    if name not in NETWORKS:
+        raise ValueError(f"network must be one of {', '.join(NETWORKS)} (learner/networks.py NETWORKS), got {name!r}")
+    return AECNet(autoencoder=NETWORKS[name])
+
+
+def init_weights(seed: int, network: str = "spec") -> tuple[AECNet, Weights]:
     torch.manual_seed(seed)
-    net = AECNet()
+    net = make_network(network)
     return net, Weights(version=0, flat=net.get_flat())

@@ -34,7 +34,7 @@ class Trainer:
         torch.set_num_threads(config.torch_threads)
         self.config = config
         self.logger = logger
-        self.net, weights = init_weights(config.seed)
+        self.net, weights = init_weights(config.seed, config.network)
         self.flat = weights.flat
         self.version = 0
         self.episodes = 0
@@ -82,7 +82,7 @@ class Trainer:
         periodic_too (a large test), result["periodic"] is the periodic test from its runs."""
         cfg = self.config
         n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
-        agents = ([("averaged", Agent.from_weights(self.average.avg))] if self.average is not None else []) + (
+        agents = ([("averaged", Agent.from_weights(self.average.avg, cfg.network))] if self.average is not None else []) + (
             [("raw", self.agent)] if self.average is None or cfg.eval_raw else [])
         tested = {kind: test_error(self.eval_env, agent, n_stimuli=n, distance=cfg.eval_distance, progress=progress,
                                    first=cfg.eval_stimuli if periodic_too else 0) for kind, agent in agents}

@@ -24,7 +24,7 @@ import ray
 
 from aec_dist.config import Config
 from aec_dist.interfaces import DropReason, Push
-from aec_dist.learner.networks import AECNet, Weights
+from aec_dist.learner.networks import AECNet, Weights, make_network
 from aec_dist.learner.optimiser import Adam, Polyak, lr_factor_at
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.update import compute_gradients
@@ -139,7 +139,7 @@ class CentralLearner(LocalAdam):
             raise RuntimeError("learner_device cuda: torch in the parameter server sees no CUDA device "
                                f"(torch {torch.__version__}: a CPU-only build?)")
         self.device = torch.device(device)
-        self.net = AECNet().to(self.device)
+        self.net = make_network(config.network).to(self.device)
         self.mirrors = mirrors
 
     def admit(self, push: Push, staleness: int, bound: int) -> tuple[DropReason | None, Any]:

@@ -40,7 +40,7 @@ from aec_dist.interfaces import (
     WeightsTag,
 )
 from aec_dist.learner import checkpoint
-from aec_dist.learner.networks import AECNet, init_weights
+from aec_dist.learner.networks import init_weights, make_network
 from aec_dist.learner.optimiser import Adam, lr_factor_at
 from aec_dist.param_server import appliers
 from aec_dist.param_server.actor import restarted_by_ray
@@ -68,7 +68,7 @@ class ParameterServer:
         self.incarnation = uuid.uuid4().hex[:8]
         self.started = time.time()
         self._lock = threading.RLock()
-        net = AECNet()
+        net = make_network(config.network)
         self.layout, self.n_params = net.layout, net.n_params
         adam = Adam(net.sizes, net.n_ae_params, config.ae_lr, config.critic_lr)
         self.counters = {"episodes": 0, "updates_applied": 0, **{f"dropped_{r}": 0 for r in DropReason},
@@ -84,7 +84,7 @@ class ParameterServer:
             if ckpt.run_id != run_id:  # a continuation (not a restart): its workers' streams start anew here
                 self.counters["resumed_at"] = self.counters["episodes"]
         else:
-            flat, self.version = init_weights(config.seed)[1].flat, 0
+            flat, self.version = init_weights(config.seed, config.network)[1].flat, 0
         if restarted:  # counted with or without a checkpoint to restart from
             self.counters["restarts"] += 1
         self.mirrors = Mirrors(config.buffer_size, patches=self.mode.mirror_patches)

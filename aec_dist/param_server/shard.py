@@ -23,7 +23,7 @@ import numpy as np
 import ray
 
 from aec_dist.config import Config
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import AECNet, make_network
 from aec_dist.learner.optimiser import Adam, Polyak, lr_factor_at
 from aec_dist.param_server.wire import decode_gradient
 
@@ -44,7 +44,7 @@ def network_parts(net: AECNet) -> list[tuple[str, int]]:
 def shard_spans(n_shards: int, net: AECNet | None = None) -> list[tuple[int, int]]:
     """K contiguous [lo, hi) spans of the flat vector, each a run of whole network parts,
     with the largest as small as it can be (the busiest shard sets the pace)."""
-    sizes = [size for _, size in network_parts(net or AECNet())]
+    sizes = [size for _, size in network_parts(net or make_network())]
     if not 1 <= n_shards <= len(sizes):
         raise ValueError(f"shards must be in 1..{len(sizes)} (the network has {len(sizes)} parts), got {n_shards}")
     ends = np.cumsum([0, *sizes])

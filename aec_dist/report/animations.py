@@ -43,8 +43,8 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     env = BinocularHeadEnv(config)
-    heads = {"untrained (random weights)": Agent(init_weights(config.seed + 1_000)[0]),
-             "trained": Agent.from_weights(weights)}
+    heads = {"untrained (random weights)": Agent(init_weights(config.seed + 1_000, config.network)[0]),
+             "trained": Agent.from_weights(weights, config.network)}
     figures: dict[str, str] = {}
     try:
         for joint, start in ANIMATED_STARTS.items():

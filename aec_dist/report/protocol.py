@@ -34,7 +34,7 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimu
     or `test`, the same weights' test made already: a run's final large test), the
     controlled-error and behaviour sets on n_stimuli."""
     env = BinocularHeadEnv(config)
-    agent = Agent.from_weights(weights)
+    agent = Agent.from_weights(weights, config.network)
     d = config.eval_distance
     try:
         if test is None:
@@ -49,7 +49,7 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimu
                                              progress=Progress("behaviour"))
         behaviour["pan_tilt_range_deg"] = config.pan_tilt_range_deg  # for the figure's caption
         print("random-weight baseline", flush=True)
-        random_net, _ = init_weights(config.seed + 1_000)
+        random_net, _ = init_weights(config.seed + 1_000, config.network)
         random = evaluation.controlled_error_set(env, Agent(random_net), n_stimuli=n_stimuli, distance=d,
                                                  progress=Progress("random weights"))
     finally:

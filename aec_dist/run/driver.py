@@ -11,7 +11,7 @@ from typing import Any
 
 from aec_dist.config import Config
 from aec_dist.learner.fused import resolve_update_impl
-from aec_dist.learner.networks import AECNet
+from aec_dist.learner.networks import make_network
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.run.console import Console
 from aec_dist.run.launcher import Launcher
@@ -92,7 +92,8 @@ def train(launcher: Launcher, console: Console, on_status=None) -> Outcome:
         run.set(state="running")
         status = run.status
         console.run_line(launcher.run_id, launcher.config, status, resolve_precision(config.precision),
-                         resolve_update_impl(config.update_impl, AECNet()), ray.cluster_resources().get("CPU", 0))
+                         resolve_update_impl(config.update_impl, make_network(config.network)),
+                         ray.cluster_resources().get("CPU", 0))
         first = status.episodes
         while not run.stop_reason and not launcher.finished():
             status = launcher.poll()

@@ -32,6 +32,11 @@ def check_inputs(config: Config, continuation: Continuation | None = None) -> No
     nothing is written: no run directory, no token, no storage). A continuation's checkpoint
     and run directory are checked already (resume.plan)."""
     StimulusSet(config.stimuli)  # raises StimulusError naming the bad file
+    from aec_dist.learner.networks import NETWORKS
+
+    if config.network not in NETWORKS:
+        raise ConfigError(f"network must be one of {', '.join(NETWORKS)} (learner/networks.py NETWORKS), got "
+                          f"{config.network!r}")
     try:
         Schedule(config.perturb)
     except PerturbationError as e:

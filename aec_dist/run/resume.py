@@ -124,7 +124,8 @@ def plan(typed: dict[str, Any], override_items: list[str]) -> Continuation:
     overrides = parse_overrides(override_items)
     fetched = _fetch(source) if is_uri(source) else None
     try:
-        ckpt = checkpoint.load(fetched or source, expected_layout=_layout())
+        ckpt = checkpoint.load(fetched or source)
+        checkpoint.check_layout(ckpt.layout, _layout(ckpt.config.network), fetched or source)
         continuation = merge(ckpt, source, typed, overrides)
         continuation.fetched = fetched
         check_target(continuation)
@@ -213,10 +214,13 @@ def _fetch(uri: str) -> Path:
     return folder / CHECKPOINT
 
 
-def _layout():
-    from aec_dist.learner.networks import AECNet
+def _layout(network: str):
+    from aec_dist.learner.networks import make_network
 
-    return AECNet().layout
+    try:
+        return make_network(network).layout
+    except ValueError as e:  # a network this code does not have
+        raise ResumeError(f"the run's {e}") from None
 
 
 # --- run.json: the definition and its continuations ---

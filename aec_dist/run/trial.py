@@ -141,7 +141,7 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli
     for other in cross_sets(cross_stimuli):
         env = BinocularHeadEnv(config.replace(stimuli="" if other == BUILTIN else other))
         try:
-            test = evaluation.test_error(env, Agent.from_weights(weights), n_stimuli=cross_test_stimuli,
+            test = evaluation.test_error(env, Agent.from_weights(weights, cfg.network), n_stimuli=cross_test_stimuli,
                                          distance=cfg.eval_distance)
         finally:
             env.close()

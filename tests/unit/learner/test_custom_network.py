@@ -9,22 +9,10 @@ from torch import nn
 
 from aec_dist.learner.agent import Agent, play_episode
 from aec_dist.learner.fused import resolve_update_impl, supports_fused
-from aec_dist.learner.networks import CHANNELS, CODE, HIDDEN, AECNet, PatchAutoencoder, spec_autoencoder
+from aec_dist.learner.networks import HIDDEN, AECNet, DeeperAutoencoder, PatchAutoencoder, spec_autoencoder
 from aec_dist.learner.optimiser import Adam
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
-
-
-class DeeperAutoencoder(PatchAutoencoder):
-    """SPEC §6's autoencoder with a second hidden layer (hidden -> hidden, LeakyReLU)."""
-
-    def __init__(self, pathway: str):
-        super().__init__(CHANNELS[pathway], HIDDEN[pathway], CODE[pathway])
-        self.enc_more = nn.Linear(HIDDEN[pathway], HIDDEN[pathway])  # registered last: its parameters come after dec's
-
-    def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        code = self.act(self.enc2(self.act(self.enc_more(self.act(self.enc1(p))))))
-        return code, self.dec(code)
 
 
 def with_change(change):
@@ -96,3 +84,35 @@ def test_a_deeper_network_acts_and_learns_on_real_episodes(env, one_thread):
     after = agent.look(states).loss  # acting sees the trained weights
     for pathway in ("parvo", "magno"):
         assert after[pathway].mean() < 0.85 * before[pathway].mean(), (pathway, after[pathway].mean(), before[pathway].mean())
+
+
+def test_a_network_chosen_by_flag_trains_checkpoints_and_is_kept_by_a_continuation(tmp_path, one_thread):
+    """--network deeper, end to end through the single-process trainer (autograd, the fused
+    kernel does not compute it): a few episodes change its weights, its checkpoint carries
+    its layout, a continuation keeps it and refuses another network."""
+    from aec_dist.config import Config
+    from aec_dist.learner import checkpoint
+    from aec_dist.learner.networks import make_network
+    from aec_dist.learner.trainer import Trainer
+    from aec_dist.run import resume
+
+    config = Config(network="deeper", batch_size=8, buffer_size=40, eval_stimuli=1, eval_large_stimuli=1,
+                    episodes=3, run_dir=str(tmp_path / "deep"))
+    trainer = Trainer(config)
+    try:
+        start = trainer.flat.copy()
+        for _ in range(3):
+            metrics = trainer.train_episode()
+        assert np.isfinite(metrics["losses/ae_magno"]) and not np.array_equal(trainer.flat, start)
+        assert resolve_update_impl(config.update_impl, trainer.net) == "autograd"
+        checkpoint.save(trainer.checkpoint(), tmp_path / "deep" / checkpoint.FILE_NAME)
+    finally:
+        trainer.close()
+    ckpt = checkpoint.load(tmp_path / "deep")
+    assert ckpt.layout == make_network("deeper").layout != AECNet().layout
+    c = resume.plan({"resume": str(tmp_path / "deep"), "episodes": 6}, [])
+    assert c.config.network == "deeper"
+    with pytest.raises(resume.ResumeError, match="--network 'spec' differs from the run's 'deeper'"):
+        resume.plan({"resume": str(tmp_path / "deep"), "episodes": 6, "network": "spec"}, [])
+    with pytest.raises(ValueError, match="network must be one of spec, deeper"):
+        make_network("wider")

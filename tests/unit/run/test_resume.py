@@ -23,7 +23,7 @@ TODAY_FIXTURE = "checkpoint-9229e20.pt.gz"
 """Written by the code of 9229e20 (the release before continuations kept their definition)."""
 OLD_FIXTURE = "checkpoint-4bc05b3.pt.gz"
 """Written by the code of 4bc05b3, before lr_schedule, ema_decay and the large test existed."""
-ADDED_SINCE_TODAY_FIXTURE_WITH_OLD_BEHAVIOUR_DEFAULT: set[str] = set()
+ADDED_SINCE_TODAY_FIXTURE_WITH_OLD_BEHAVIOUR_DEFAULT: set[str] = {"network"}  # "spec": the one network before
 """Fields added after TODAY_FIXTURE whose default reproduces the behaviour before them (the
 others go in config.LEGACY_VALUES)."""
 
