@@ -93,10 +93,13 @@ def parse_grid(items: list[str]) -> dict[str, list]:
 
 
 def trials(seeds: list[int], rewards: list[str], grid: dict[str, list]) -> list[dict]:
-    """Every combination, as {"name", "overrides"}; the name is the trial's directory."""
+    """Every combination, as {"name", "overrides"}; the name is the trial's directory. In the
+    order they run (one at a time on a small cluster): seed by seed, each seed's groups
+    together, so an interrupted sweep has compared its groups on the same seeds."""
     combos: list[dict] = [{}]
     for field, values in [("reward", rewards), *grid.items(), ("seed", seeds)]:
         combos = [{**c, field: v} for c in combos for v in values]
+    combos.sort(key=lambda c: seeds.index(c["seed"]))  # (stable: the groups keep their order)
     return [{"name": "_".join(f"{k}-{_slug(v)}" for k, v in c.items()), "overrides": c} for c in combos]
 
 

@@ -22,8 +22,8 @@ def test_seeds_grid_and_trial_names():
     assert sweep.parse_seeds("1-3,8,2") == [1, 2, 3, 8]
     assert sweep.parse_grid(["ae-lr=1e-4,5e-4", "tensorboard=false"]) == {"ae_lr": [1e-4, 5e-4], "tensorboard": [False]}
     names = [t["name"] for t in sweep.trials([1, 2], ["new", "old"], {"stimuli": ["/data/mcgill/"]})]
-    assert names == ["reward-new_stimuli-mcgill_seed-1", "reward-new_stimuli-mcgill_seed-2",
-                     "reward-old_stimuli-mcgill_seed-1", "reward-old_stimuli-mcgill_seed-2"]
+    assert names == ["reward-new_stimuli-mcgill_seed-1", "reward-old_stimuli-mcgill_seed-1",
+                     "reward-new_stimuli-mcgill_seed-2", "reward-old_stimuli-mcgill_seed-2"]  # seed by seed
     assert group_key({"reward": "new", "stimuli": "x", "seed": 3}) == "reward=new stimuli=x"
 
 
