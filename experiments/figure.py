@@ -29,7 +29,7 @@ import numpy as np
 
 from aec_dist.report.curves import training_curves
 from aec_dist.report.sweep import TRIAL_FILE
-from aec_dist.run.resume import read_run_json
+from aec_dist.run.record import read_run_json
 from aec_dist.sim.head import JOINTS
 from experiments.common import RESULTS
 

@@ -19,7 +19,8 @@ from aec_dist.param_server.policy import check_staleness_bound, staleness_bound,
 from aec_dist.run.evaluations import Evaluations
 from aec_dist.run.placement import LaunchError, check_capacity, check_memory, free_memory, node_resource, with_learner_device
 from aec_dist.run.pool import PlacementError, WorkerPool
-from aec_dist.run.resume import Continuation, write_run_json
+from aec_dist.run.record import write_run_json
+from aec_dist.run.resume import Continuation
 from aec_dist.run.state import RunState, ServerHealth, WorkerHealth
 
 STOP_TIMEOUT_S = 20.0

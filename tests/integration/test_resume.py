@@ -13,12 +13,14 @@ import skimage.data
 
 from aec_dist.learner import checkpoint
 from aec_dist.logs import read_jsonl
-from aec_dist.run.resume import current_config
+from aec_dist.run.record import current_config
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import Output, grpc_address, launch, start_launch, tiny, wait_for
 
-DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-schedule", "constant"]
+# (a new crop every episode: 8 outcomes per episode, so two streams' first draws differ by chance ~never)
+DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-schedule", "constant",
+              "--episodes-per-texture", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,7 @@ def first(tmp_path_factory) -> Path:
     return cwd
 
 
-def draws(run_dir: Path, worker: int, n: int = 3) -> list:
+def draws(run_dir: Path, worker: int, n: int = 4) -> list:
     """A worker's first n episodes in a log: the crop shown and its turn (drawn from the
     worker's stream, whatever the weights do)."""
     records = [r for r in read_jsonl(run_dir / "metrics.jsonl") if r.get("worker") == worker and "episode/crop" in r]
@@ -48,7 +50,7 @@ def continued(first) -> dict:
     """A continued twice from its checkpoint, with no definition flag: into b (its status read
     while it trains) and into c."""
     flags = tiny()
-    proc = start_launch(["--resume", "a", "--run-dir", "b", "--episodes", "14", *flags], cwd=first)
+    proc = start_launch(["--resume", "a", "--run-dir", "b", "--episodes", "16", *flags], cwd=first)
     output = Output(proc)
     token = wait_for(lambda: (first / "b" / "grpc_token").is_file() and (first / "b" / "grpc_token").read_text(),
                      120, what="b's token").strip()
@@ -65,7 +67,7 @@ def continued(first) -> dict:
         served = dict(wait_for(status, 120, what="b's status").config)
     text = output.wait(timeout=300)
     assert proc.returncode == 0, text
-    c = launch(["--resume", "a", "--run-dir", "c", "--episodes", "14", *tiny()], cwd=first)
+    c = launch(["--resume", "a", "--run-dir", "c", "--episodes", "16", *tiny()], cwd=first)
     assert c.returncode == 0, c.stdout + c.stderr
     return {"served": served, "b": text}
 
@@ -76,7 +78,7 @@ def test_a_continuation_without_flags_keeps_the_stored_definition(first, continu
     assert run["run_id"] == original["run_id"] and run["config"] == original["config"]  # the original definition
     (record,) = run["continuations"]
     assert record["resumed_from"] == "a" and record["version"] == 8 and record["overrides"] == {}
-    assert record["changed"]["episodes"] == [8, 14] and "--resume a --run-dir b" in record["command"]
+    assert record["changed"]["episodes"] == [8, 16] and "--resume a --run-dir b" in record["command"]
     now = current_config(run)
     images = str((first / "images").resolve())
     for config in (now, {k: v for k, v in continued["served"].items()}):
@@ -84,15 +86,19 @@ def test_a_continuation_without_flags_keeps_the_stored_definition(first, continu
         assert (config["lr_schedule"], config["stimuli"]) == ("constant", images)
     b = checkpoint.load(first / "b")
     assert b.config.lr_schedule == "constant"
-    assert b.version == 14 == b.counters["episodes"] and b.adam["step"] == 14  # versions, counters and Adam go on
+    assert b.version == 16 == b.counters["episodes"] and b.adam["step"] == 16  # versions, counters and Adam go on
     assert "resumed from" in continued["b"] and "continue: python -m aec_dist.launch --resume" in continued["b"]
 
 
 def test_a_continuation_draws_new_episodes_and_two_continuations_the_same(first, continued):
+    # How many of a run's episodes each worker plays is the scheduler's, so each worker's
+    # streams are compared over the episodes every run has of it (8 in each, 2 workers).
     for worker in (0, 1):
         a, b, c = (draws(first / d, worker) for d in "abc")
-        assert len(a) == len(b) == 3 and a != b, (a, b)
-        assert b == c
+        k = min(len(a), len(b), len(c))
+        assert k >= 2, (a, b, c)
+        assert a[:k] != b[:k], (a, b)
+        assert b[:k] == c[:k], (b, c)
 
 
 def test_the_replay_buffers_travel_with_the_checkpoint(first, continued):

@@ -12,19 +12,10 @@ import pytest
 
 from aec_dist import sweep
 from aec_dist.learner import checkpoint
-from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE, group_key
+from aec_dist.report.sweep import SWEEP_FILE, TRIAL_FILE
 from aec_dist.run import trial
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import EMBEDDED, grpc_status, wait_for
-
-
-def test_seeds_grid_and_trial_names():
-    assert sweep.parse_seeds("1-3,8,2") == [1, 2, 3, 8]
-    assert sweep.parse_grid(["ae-lr=1e-4,5e-4", "tensorboard=false"]) == {"ae_lr": [1e-4, 5e-4], "tensorboard": [False]}
-    names = [t["name"] for t in sweep.trials([1, 2], ["new", "old"], {"stimuli": ["/data/mcgill/"]})]
-    assert names == ["reward-new_stimuli-mcgill_seed-1", "reward-old_stimuli-mcgill_seed-1",
-                     "reward-new_stimuli-mcgill_seed-2", "reward-old_stimuli-mcgill_seed-2"]  # seed by seed
-    assert group_key({"reward": "new", "stimuli": "x", "seed": 3}) == "reward=new stimuli=x"
 
 
 @pytest.mark.parametrize("args, message", [

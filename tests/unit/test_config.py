@@ -134,7 +134,7 @@ def test_the_configuration_page_is_generated_from_the_current_dataclass():
 
 
 def test_storage_uris_are_persisted_with_every_unknown_option_redacted():
-    from aec_dist.config import redacted_uri
+    from aec_dist.redaction import redacted_uri
 
     cfg = Config(storage="s3://b/runs/x?endpoint_override=10.0.0.5:9000&scheme=http&role_arn=arn:aws:iam::1:role/r")
     stored = cfg.persistable()["storage"]

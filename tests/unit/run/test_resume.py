@@ -15,7 +15,7 @@ from aec_dist import launch
 from aec_dist.config import LEGACY_VALUES, OPERATIONAL, Config
 from aec_dist.learner import checkpoint
 from aec_dist.learner.trainer import Trainer
-from aec_dist.run import resume
+from aec_dist.run import record, resume
 from aec_dist.run.resume import ResumeError
 
 FIXTURES = Path(__file__).parents[2] / "fixtures"
@@ -50,7 +50,7 @@ def run_a(tmp_path_factory) -> Path:
         checkpoint.save(ckpt, folder / checkpoint.FILE_NAME)
     finally:
         trainer.close()
-    resume.write_run_json(config, "run-a", None, "fp32", "python -m aec_dist.launch ...")
+    record.write_run_json(config, "run-a", None, "fp32", "python -m aec_dist.launch ...")
     return folder
 
 
@@ -121,7 +121,7 @@ def test_refusals_exit_2_with_one_line_and_change_nothing(run_a, tmp_path, monke
     other = fixture(TODAY_FIXTURE, tmp_path / "B")
     logs = tmp_path / "C"
     logs.mkdir()
-    resume.write_run_json(Config(run_dir=str(logs)), "run-c", None, "fp32")
+    record.write_run_json(Config(run_dir=str(logs)), "run-c", None, "fp32")
     before = {d: sums(d) for d in (run_a, other, logs)}
     monkeypatch.chdir(tmp_path)
     argv = [a.replace("A", str(run_a)) if a.startswith(("file://A", "A/")) else a for a in argv]
@@ -144,15 +144,15 @@ def test_a_continuation_into_a_new_folder_of_the_same_run_is_allowed(run_a, tmp_
     first = resume.plan({"resume": str(run_a), "episodes": 9, "run_dir": str(tmp_path / "D")}, ["epsilon=0.1"])
     first.command = "python -m aec_dist.launch --resume a --run-dir D --override epsilon=0.1"
     (tmp_path / "D").mkdir()
-    resume.write_run_json(first.config, "run-d", first, "fp32")
+    record.write_run_json(first.config, "run-d", first, "fp32")
     again = resume.plan({"resume": str(run_a), "episodes": 9, "run_dir": str(tmp_path / "D")}, ["epsilon=0.1"])
     run = json.loads((tmp_path / "D" / "run.json").read_text())
     assert run["run_id"] == "run-a" and run["config"]["epsilon"] == 0.05 and run["config"]["reward"] == "old"
-    (record,) = run["continuations"]
-    assert record["run_id"] == "run-d" and record["continued_run"] == "run-a"
-    assert record["overrides"] == {"epsilon": [0.05, 0.1]} and record["episodes"] == 3 == record["version"]
-    assert record["command"].startswith("python -m aec_dist.launch --resume a") and record["cpu"] and record["commit"]
-    assert resume.current_config(run)["epsilon"] == 0.1 == again.config.epsilon
+    (entry,) = run["continuations"]
+    assert entry["run_id"] == "run-d" and entry["continued_run"] == "run-a"
+    assert entry["overrides"] == {"epsilon": [0.05, 0.1]} and entry["episodes"] == 3 == entry["version"]
+    assert entry["command"].startswith("python -m aec_dist.launch --resume a") and entry["cpu"] and entry["commit"]
+    assert record.current_config(run)["epsilon"] == 0.1 == again.config.epsilon
 
 
 def test_in_place_continuations_append_to_run_json(run_a, tmp_path):
@@ -160,10 +160,10 @@ def test_in_place_continuations_append_to_run_json(run_a, tmp_path):
     shutil.copytree(run_a, folder)
     for n in (1, 2):
         c = resume.plan({"resume": str(folder), "episodes": 3 + n}, [])
-        resume.write_run_json(c.config, f"cont-{n}", c, "fp32")
+        record.write_run_json(c.config, f"cont-{n}", c, "fp32")
     run = json.loads((folder / "run.json").read_text())
     assert run["run_id"] == "run-a" and [r["run_id"] for r in run["continuations"]] == ["cont-1", "cont-2"]
-    assert run["config"]["episodes"] == 3 and resume.current_config(run)["episodes"] == 5
+    assert run["config"]["episodes"] == 3 and record.current_config(run)["episodes"] == 5
 
 
 def test_the_checkpoint_of_9229e20_resumes_with_its_stored_values(tmp_path):
