@@ -30,13 +30,13 @@ import torch
 from aec_dist.config import Config
 from aec_dist.interfaces import Push
 from aec_dist.learner.agent import Agent
-from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
+from aec_dist.learner.networks import GRID, init_weights, make_network
 from aec_dist.learner.precision import resolve_precision
 from aec_dist.learner.replay import ReplayBuffer
 from aec_dist.learner.update import compute_gradients
 from aec_dist.sim import BinocularHeadEnv
 from benchmarks.common import timed, write_result
-from benchmarks.learner import BATCH, gemm_peak, update_gflop
+from benchmarks.learner import BATCH, autoencoder_gflop, gemm_peak, update_gflop
 
 GEMM_OPS = ("aten::mm", "aten::addmm", "aten::mkldnn_convolution", "aten::convolution_backward", "aten::bmm")
 
@@ -51,24 +51,24 @@ def memory_bandwidth(mib: int = 64) -> float:
 
 
 def look_gflop(batch: int = 1) -> float:
-    """The autoencoders' forward GEMMs of one look: 2 N (K H + H C + C K) per pathway and
-    scale, N = 49 patches per observation (the critics add ~10 %, not counted)."""
-    n = batch * GRID * GRID
-    return sum(2 * 2 * n * (k * h + h * c + c * k) for k, h, c in
-               ((CHANNELS[p] * PATCH * PATCH, HIDDEN[p], CODE[p]) for p in PATHWAYS)) / 1e9
+    """The autoencoders' forward GEMMs of one look (49 patches per observation, counted on
+    the network; the critics add ~10 %, not counted)."""
+    return autoencoder_gflop(batch=batch, backward=False)
 
 
-def elementwise_bytes(batch: int, dtype_bytes: int) -> float:
-    """Bytes the update's non-GEMM passes move (read + written), per autoencoder and chunk
-    of n rows: x from uint8 (1 + d per element), err initialised from x (2d), the norm of
-    err (d), LeakyReLU on a1 and the codes in place (2d each), their backward (3d each),
-    the bias broadcasts (d); summed over pathways, scales and chunks."""
+def elementwise_bytes(batch: int, dtype_bytes: int, network: str = "spec") -> float:
+    """Bytes the fused update's non-GEMM passes move (read + written), per autoencoder (its
+    layer sizes read off the network) and chunk of n rows: x from uint8 (1 + d per element,
+    magno's), err initialised from x (2d), the norm of err (d), LeakyReLU on a1 and the
+    codes in place (2d each), their backward (3d each), the bias broadcasts (d)."""
+    with torch.device("meta"):
+        net = make_network(network)
     n = batch * GRID * GRID
     total = 0.0
-    for p in PATHWAYS:
-        k, h, c = CHANNELS[p] * PATCH * PATCH, HIDDEN[p], CODE[p] + 1
-        total += 2 * n * (k * (1 + dtype_bytes) * (p == "magno") + k * 3 * dtype_bytes
-                          + (h + c) * 6 * dtype_bytes)
+    for name, ae in net.ae.items():
+        k, h, c = ae.enc1.in_features, ae.enc1.out_features, ae.enc2.out_features + 1
+        total += n * (k * (1 + dtype_bytes) * name.startswith("magno") + k * 3 * dtype_bytes
+                      + (h + c) * 6 * dtype_bytes)
     return total
 
 

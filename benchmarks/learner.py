@@ -9,9 +9,9 @@ gradient, Adam on the CPU) and a simulator worker's episode on one CPU core of t
 same machine: updates/s, and how many workers one learner on that device can feed.
 `--device cpu` runs the same path on the CPU (with --threads).
 
-The update's GEMM work is counted exactly from the layer sizes (SPEC §6: ~21 GFLOP,
-forward and backward of the four patch autoencoders; the critics add ~1 %, not
-counted). Peak: the best of large square and update-shaped GEMMs, at the same thread
+The update's GEMM work is counted from the network itself (torch's FlopCounterMode;
+SPEC §6's network: ~21 GFLOP, forward and backward of the four patch autoencoders; the
+critics add ~1 %, not counted). Peak: the best of large square and update-shaped GEMMs, at the same thread
 count and precision.
 """
 
@@ -23,10 +23,11 @@ import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from aec_dist.config import Config
 from aec_dist.learner.agent import Agent, play_episode
-from aec_dist.learner.networks import CHANNELS, CODE, GRID, HIDDEN, PATCH, PATHWAYS, init_weights
+from aec_dist.learner.networks import CHANNELS, GRID, PATCH, PATHWAYS, SCALES, init_weights, make_network
 from aec_dist.learner.optimiser import Adam
 from aec_dist.learner.precision import COMPUTE_DTYPE, native_bf16, resolve_precision
 from aec_dist.learner.replay import ReplayBuffer
@@ -37,15 +38,28 @@ from benchmarks.common import write_result
 BATCH = 200
 
 
-def update_gflop(batch: int = BATCH) -> float:
-    """Forward (3 GEMMs), weight gradients (3) and input gradients of layers 2 and 3, per
-    autoencoder, both scales: 2 * N * (2 K H + 3 H C + 3 C K) FLOP with N = batch * 49."""
-    n = batch * GRID * GRID
-    total = 0
-    for p in PATHWAYS:
-        k, h, c = CHANNELS[p] * PATCH * PATCH, HIDDEN[p], CODE[p]
-        total += 2 * 2 * n * (2 * k * h + 3 * h * c + 3 * c * k)
-    return total / 1e9
+def autoencoder_gflop(network: str = "spec", batch: int = BATCH, backward: bool = True) -> float:
+    """The GEMM work of the network's four patch autoencoders on `batch` observations (49
+    patches each), counted by torch's FlopCounterMode on meta tensors (nothing computed):
+    the forward, and with backward the weight gradients and the input gradients past the
+    first layer, as one update computes them. For SPEC §6's network at 200: ~21 GFLOP."""
+    with torch.device("meta"):
+        net = make_network(network)
+    rows = batch * GRID * GRID
+    with FlopCounterMode(display=False) as counter:
+        for p in PATHWAYS:
+            for s in SCALES:
+                x = torch.zeros(rows, CHANNELS[p] * PATCH * PATCH, device="meta")
+                _, reconstruction = net.ae[f"{p}_{s}"](x)
+                if backward:
+                    (reconstruction - x).square().sum().backward()
+    return counter.get_total_flops() / 1e9
+
+
+def update_gflop(batch: int = BATCH, network: str = "spec") -> float:
+    """One update's autoencoder GEMMs: forward, weight gradients, input gradients of every
+    layer but the first (the critics add ~1 %, not counted)."""
+    return autoencoder_gflop(network, batch, backward=True)
 
 
 def _time(fn, repeat: int) -> list[float]:

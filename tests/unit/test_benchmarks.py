@@ -9,8 +9,10 @@ from experiments.learning import summarise
 from experiments.run_summary import compute_share, schedule_share, where_time_went
 
 
-def test_update_flop_count_matches_spec():
+def test_update_flop_count_matches_spec_and_reads_the_network():
     assert update_gflop() == pytest.approx(21.2, abs=0.1)  # SPEC §6: ~21 GFLOP per batch of 200
+    # "deeper" adds a hidden -> hidden layer: counted from the modules, not from constants
+    assert update_gflop(network="deeper") > 1.2 * update_gflop()
 
 
 def test_first_episode_staying_below_one():
