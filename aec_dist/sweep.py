@@ -183,6 +183,10 @@ def _sweep(sweep_dir: Path, spec: dict, base: Config, how: str, dashboard: str) 
         return 2
     print(f"aec_dist sweep: {how}; {cpus:g} CPUs; {len(spec['trials'])} trials of {need:g} CPUs in {sweep_dir}"
           + (f"; Ray dashboard http://{dashboard}" if dashboard else ""), flush=True)
+    nodes = sum(n["Alive"] for n in ray.nodes())
+    if nodes > 1:  # trials write their run dirs, and look for the stop file, on the node they run on
+        print(f"aec_dist sweep: {nodes} nodes: {sweep_dir} must be a disk every node sees (a shared disk), or a "
+              "Ctrl-C will not reach trials on other nodes, and the summary and --resume will not find them", flush=True)
     # (a sweep stopped before Tune first saved its state starts its trials afresh)
     with stopping_trials_gracefully(sweep_dir):
         grid = tuner(sweep_dir, spec, restore=(sweep_dir / "tune").is_dir()).fit()
