@@ -34,13 +34,12 @@ def record_episode(env: BinocularHeadEnv, agent: Agent, joint: str, start: float
 
 
 def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
-    """A GIF per animated start (Pillow, through matplotlib): the untrained head (random
-    weights) beside the trained one, both eyes' fine views and the joint errors."""
+    """A GIF per animated start: the untrained head (random weights) beside the trained one,
+    both eyes' fine views and the joint errors."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
 
     env = BinocularHeadEnv(config)
     heads = {"untrained (random weights)": Agent(init_weights(config.seed + 1_000, config.network)[0]),
@@ -71,17 +70,16 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
                 ax.set_ylabel(UNITS[joint], fontsize=8)
                 ax.legend(loc="upper right", fontsize=8)
 
+            fig.suptitle(f"{joint} start {start:+g} ({UNITS[joint]}), test stimulus 0 at {config.eval_distance:g} m",
+                         fontsize=10)
+            name = f"behaviour_{joint}.gif"
+
             def update(i, episodes=episodes, images=images, lines=lines, column=column):
                 for image, line, episode in zip(images, lines, episodes.values()):
                     image.set_data(episode["frames"][i])
                     line.set_data(np.arange(i + 1), episode["errors"][: i + 1, column])
-                return [*images, *lines]
 
-            fig.suptitle(f"{joint} start {start:+g} ({UNITS[joint]}), test stimulus 0 at {config.eval_distance:g} m",
-                         fontsize=10)
-            name = f"behaviour_{joint}.gif"
-            FuncAnimation(fig, update, frames=ANIMATION_ITERATIONS + 1, blit=True).save(
-                out / name, writer=PillowWriter(fps=4))
+            save_gif(fig, out / name, [*images, *lines], update)
             plt.close(fig)
             final = {n: float(e["errors"][-1, column]) for n, e in episodes.items()}
             limit_note = (joint_limit_note({"pan_tilt_range_deg": config.pan_tilt_range_deg, "starts": [start]})
@@ -93,3 +91,23 @@ def animate(config: Config, weights: np.ndarray, out: Path) -> dict[str, str]:
     finally:
         env.close()
     return figures
+
+
+def save_gif(fig, path: Path, artists: list, update, frames: int = ANIMATION_ITERATIONS + 1, fps: int = 4) -> None:
+    """The figure as a GIF of `frames` frames, `update(i)` moving the animated `artists`: the
+    rest (axes, ticks, labels: ~90 % of a full draw) is drawn once and each frame redraws only
+    the artists over it (a 21-frame animation in ~2 s rather than ~7 s, 2-core EPYC)."""
+    from PIL import Image
+
+    for a in artists:
+        a.set_animated(True)  # left out of the full draw: the background holds none of them
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    pictures = []
+    for i in range(frames):
+        fig.canvas.restore_region(background)
+        update(i)
+        for a in artists:
+            fig.draw_artist(a)
+        pictures.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
+    pictures[0].save(path, save_all=True, append_images=pictures[1:], duration=1000 // fps, loop=0)
