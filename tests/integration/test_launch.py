@@ -1,6 +1,7 @@
 """`python -m aec_dist.launch` end to end on an embedded local Ray (no cluster running)."""
 
 import json
+import os
 import re
 
 import numpy as np
@@ -75,9 +76,11 @@ def test_embedded_run_to_completion(tmp_path):
 def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(tmp_path, bystander_cluster):
     """As a user types it (no --address): the session's bystander cluster (0 CPUs) is joined,
     and the launch says it cannot place its workers there; with none running, it starts
-    an embedded Ray."""
+    an embedded Ray. (RAY_ADDRESS names the bystander, as on a cluster's node: Ray's own
+    search would join whichever Ray this machine started last, a user's run included.)"""
+    env = {**os.environ, "RAY_ADDRESS": bystander_cluster.address} if bystander_cluster else None
     out = launch(["--workers", "1", "--episodes", "2", "--eval-every", "0", "--run-dir", "run", *tiny()],
-                 cwd=tmp_path, embedded=False, timeout=180)
+                 cwd=tmp_path, embedded=False, timeout=180, env=env)
     if bystander_cluster is None:
         assert out.returncode == 0 and "started an embedded local Ray (no cluster was running)" in out.stdout, out
     else:

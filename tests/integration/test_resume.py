@@ -18,7 +18,7 @@ from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import Output, grpc_address, launch, start_launch, tiny, wait_for
 
-# (a new crop every episode: 8 outcomes per episode, so two streams' first draws differ by chance ~never)
+# (a new crop every episode: 8 outcomes each, so two streams' first 4 draws coincide by chance 1 in 4096)
 DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-schedule", "constant",
               "--episodes-per-texture", "1"]
 
@@ -93,12 +93,18 @@ def test_a_continuation_without_flags_keeps_the_stored_definition(first, continu
 def test_a_continuation_draws_new_episodes_and_two_continuations_the_same(first, continued):
     # How many of a run's episodes each worker plays is the scheduler's, so each worker's
     # streams are compared over the episodes every run has of it (8 in each, 2 workers).
+    # Replayed streams would make a and b equal for every worker; new ones differ by chance
+    # only with probability 1/8 per episode compared, so the workers are compared together.
+    seen = {d: [] for d in "abc"}
     for worker in (0, 1):
         a, b, c = (draws(first / d, worker) for d in "abc")
         k = min(len(a), len(b), len(c))
-        assert k >= 2, (a, b, c)
-        assert a[:k] != b[:k], (a, b)
-        assert b[:k] == c[:k], (b, c)
+        assert k >= 1, (worker, a, b, c)
+        assert b[:k] == c[:k], (worker, b, c)
+        for d, x in zip("abc", (a, b, c)):
+            seen[d] += x[:k]
+    assert len(seen["a"]) >= 4, seen
+    assert seen["a"] != seen["b"], seen
 
 
 def test_the_replay_buffers_travel_with_the_checkpoint(first, continued):
