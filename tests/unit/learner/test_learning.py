@@ -17,12 +17,14 @@ N_STIMULI = 5
 
 @pytest.fixture(scope="module")
 def trained(env):
-    """Autoencoders trained for 250 updates on real renders whose errors are mostly small
-    (as a calibrated head's would be): N(0, 1.5) on one joint at a time."""
+    """Autoencoders trained for 200 updates on 120 real renders whose errors are mostly small
+    (as a calibrated head's would be): N(0, 1.5) on one joint at a time. (Measured margins at
+    200: losses at 0.18 / 0.14 of their start, the V's ends 1.17-1.35x its bottom, every step
+    of it >= 0.5 % of the bottom; at 250 updates and 240 renders ~25 % more time for 1.2-1.4x.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     magno = []
-    for _ in range(240):
+    for _ in range(120):
         joint = ["pan", "tilt", "vergence"][int(rng.integers(3))]
         env.reset(options={"stimulus": int(rng.integers(20)),
                            f"{joint}_error": float(np.clip(rng.normal(0, 1.5), -6, 6))})
@@ -32,7 +34,7 @@ def trained(env):
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
     adam, flat, curve = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4), weights.flat.copy(), []
     zeros = np.zeros((48, 3))
-    for _ in range(250):
+    for _ in range(200):
         batch = {"magno": magno[rng.integers(0, len(magno), 48)], "actions": zeros.astype(np.int64),
                  "rewards": zeros.astype(np.float32)}
         grad, metrics = compute_gradients(net, batch)
