@@ -230,7 +230,14 @@ class Output:
         return self.text()
 
 
+HANG_GUARD_S = 300.0
+
+
 def wait_for(predicate, timeout: float, interval: float = 0.5, what: str = "condition"):
+    """The predicate's first true value. The timeout is a hang guard, never a verdict on
+    speed: at least HANG_GUARD_S (a run's start and first episodes took > 120 s on a 2-core
+    machine busy with another training run), so only a run that stopped moving fails it."""
+    timeout = max(timeout, HANG_GUARD_S)
     deadline = time.time() + timeout
     while time.time() < deadline:
         value = predicate()

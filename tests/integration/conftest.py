@@ -7,14 +7,23 @@ import pytest
 
 @pytest.hookimpl(trylast=True)  # after any reordering plugin (pytest-randomly)
 def pytest_collection_modifyitems(config, items):
-    """A test marked `last` ends its module's shared run: it goes after the module's others,
-    whatever order they run in. (tests/conftest.py marks these tests `ray`.)"""
+    """A test marked `last` ends its module's shared run: it goes after the module's others
+    on the same run (the same parameters: [gradients] after the other [gradients] tests, so
+    the run is not started again for it), whatever order they run in. (tests/conftest.py
+    marks these tests `ray`.)"""
     last = [i for i in items if i.get_closest_marker("last")]
     for item in last:
         items.remove(item)
-    for item in last:  # after the last item of its module
-        where = max((k for k, other in enumerate(items) if other.path == item.path), default=len(items) - 1)
-        items.insert(where + 1, item)
+    for item in last:
+        mine = _params(item)
+        module = [k for k, other in enumerate(items) if other.path == item.path]
+        same = [k for k in module if all(_params(items[k]).get(name) == v for name, v in mine.items())]
+        items.insert(max(same or module, default=len(items) - 1) + 1, item)
+
+
+def _params(item) -> dict:
+    spec = getattr(item, "callspec", None)
+    return spec.params if spec else {}
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -1,4 +1,5 @@
-"""`python -m aec_dist.launch` end to end on an embedded local Ray (no cluster running)."""
+"""`python -m aec_dist.launch` end to end: on an embedded local Ray (no cluster running) where
+that is what is tested, else on one cluster the module shares."""
 
 import json
 import os
@@ -14,7 +15,18 @@ from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
 from aec_dist.run.placement import LaunchError, with_learner_device
-from tests.ray_helpers import launch, tiny
+from tests.ray_helpers import Cluster, launch, tiny
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One Ray for the launches that need no embedded Ray of their own (starting one is
+    ~10 s of a tiny launch on 2 cores)."""
+    c = Cluster(num_cpus=2)
+    try:
+        yield c
+    finally:
+        c.stop()
 
 
 def test_embedded_run_to_completion(tmp_path):
@@ -90,11 +102,12 @@ def test_with_no_address_a_launch_joins_the_running_cluster_else_starts_its_own(
 
 @pytest.mark.parametrize("mode,shards", [("gradients", 1), ("learner", 1), ("gradients", 3)],
                          ids=["gradients", "learner", "gradients-3-shards"])
-def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, mode, shards):
+def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path, cluster, mode, shards):
     """The synchronous limit of the asynchronous scheme: bit-identical weights, whether the
     worker computes the gradient or the learner does (on the batch the worker drew), and
     with the weights and Adam split over three shards."""
-    flags = ["--workers", "1", "--max-staleness", "0", "--episodes", "5", "--eval-every", "0", "--seed", "7",
+    flags = ["--address", cluster.address, "--workers", "1", "--max-staleness", "0", "--episodes", "5",
+             "--eval-every", "0", "--seed", "7",
              "--mode", mode, "--shards", str(shards), "--precision", "fp32", "--run-dir", "run", *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr

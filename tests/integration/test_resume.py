@@ -16,7 +16,7 @@ from aec_dist.logs import read_jsonl
 from aec_dist.run.record import current_config
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import Output, grpc_address, launch, start_launch, tiny, wait_for
+from tests.ray_helpers import Cluster, Output, grpc_address, launch, start_launch, tiny, wait_for
 
 # (a new crop every episode: 8 outcomes each, so two streams' first 4 draws coincide by chance 1 in 4096)
 DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-schedule", "constant",
@@ -24,7 +24,17 @@ DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-sche
 
 
 @pytest.fixture(scope="module")
-def first(tmp_path_factory) -> Path:
+def cluster():
+    """One Ray for the module's three launches (an embedded one is ~10 s of each)."""
+    c = Cluster(num_cpus=2)
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory, cluster) -> Path:
     """Run A: 2 workers, 8 episodes, a definition unlike the defaults, its own stimuli."""
     cwd = tmp_path_factory.mktemp("resume")
     images = cwd / "images"
@@ -32,7 +42,8 @@ def first(tmp_path_factory) -> Path:
     for name in ("astronaut.png", "coffee.png"):
         shutil.copy(Path(skimage.data.__file__).parent / name, images)
     out = launch(["--workers", "2", "--episodes", "8", "--eval-every", "0", "--checkpoint-every", "1000",
-                  "--stimuli", "images", "--run-dir", "a", *DEFINITION, *tiny()], cwd=cwd)
+                  "--stimuli", "images", "--run-dir", "a", "--address", cluster.address, *DEFINITION, *tiny()],
+                 cwd=cwd)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "continue: python -m aec_dist.launch --resume " in out.stdout
     return cwd
@@ -46,10 +57,10 @@ def draws(run_dir: Path, worker: int, n: int = 4) -> list:
 
 
 @pytest.fixture(scope="module")
-def continued(first) -> dict:
+def continued(first, cluster) -> dict:
     """A continued twice from its checkpoint, with no definition flag: into b (its status read
     while it trains) and into c."""
-    flags = tiny()
+    flags = ["--address", cluster.address, *tiny()]
     proc = start_launch(["--resume", "a", "--run-dir", "b", "--episodes", "16", *flags], cwd=first)
     output = Output(proc)
     token = wait_for(lambda: (first / "b" / "grpc_token").is_file() and (first / "b" / "grpc_token").read_text(),
@@ -67,7 +78,8 @@ def continued(first) -> dict:
         served = dict(wait_for(status, 120, what="b's status").config)
     text = output.wait(timeout=300)
     assert proc.returncode == 0, text
-    c = launch(["--resume", "a", "--run-dir", "c", "--episodes", "16", *tiny()], cwd=first)
+    c = launch(["--resume", "a", "--run-dir", "c", "--episodes", "16", "--address", cluster.address, *tiny()],
+               cwd=first)
     assert c.returncode == 0, c.stdout + c.stderr
     return {"served": served, "b": text}
 

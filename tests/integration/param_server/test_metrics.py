@@ -48,6 +48,7 @@ def scrape() -> str:
     return urllib.request.urlopen(request, timeout=10).read().decode()
 
 
+@pytest.mark.slow  # 40 s of waiting on the exporter's clock, not the run's: no budget makes it shorter
 def test_the_test_error_stays_on_the_endpoint_between_evaluations(cluster):
     recorder = Recorder.remote()
     ray.get([recorder.evaluation.remote(), recorder.push.remote()])
