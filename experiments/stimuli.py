@@ -29,6 +29,7 @@ from experiments.steady import trial_summary
 OUT = RESULTS / "stimuli"
 DEFAULT = RESULTS / "steady"
 BUILTIN, MCGILL = "built-in", "mcgill"
+SEEDS = 3  # per arm, as the default's recorded arm
 
 
 def test_of(stats: dict) -> dict:
@@ -126,14 +127,16 @@ def main() -> None:
         if trials:
             arms.append(arm_summary(arm.name, trials))
     summary = {"arms": arms}
-    if all(MCGILL in a and BUILTIN in a for a in arms) and len(arms) > 1:
+    short = [f"{a['arm']} has {len(a['seeds'])} of {SEEDS} seeds" for a in arms if len(a["seeds"]) < SEEDS]
+    if short:  # a choice on fewer seeds than the default's would read one seed's luck as the arm's
+        summary["not_chosen"] = "; ".join(short)
+    elif all(MCGILL in a and BUILTIN in a for a in arms) and len(arms) > 1:
         summary["choice"] = choose(arms)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     text = table([a for a in arms if MCGILL in a and BUILTIN in a])
     (args.out / "table.md").write_text(text)
     print(text)
-    if "choice" in summary:
-        print("choice:", summary["choice"])
+    print("choice:", summary.get("choice") or f"none yet ({summary.get('not_chosen', 'one arm')})")
 
 
 if __name__ == "__main__":
