@@ -21,7 +21,7 @@ from tests.ray_helpers import Cluster, launch, tiny
 @pytest.fixture(scope="module")
 def cluster():
     """One Ray for the launches that need no embedded Ray of their own (starting one is
-    ~10 s of a tiny launch on 2 cores)."""
+    ~9 s of a tiny launch on 2 cores)."""
     c = Cluster(num_cpus=2)
     try:
         yield c

@@ -25,7 +25,7 @@ DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-sche
 
 @pytest.fixture(scope="module")
 def cluster():
-    """One Ray for the module's three launches (an embedded one is ~10 s of each)."""
+    """One Ray for the module's three launches (an embedded one is ~9 s of each)."""
     c = Cluster(num_cpus=2)
     try:
         yield c
