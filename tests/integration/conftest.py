@@ -52,3 +52,17 @@ def bystander_cluster():
             f"{alive.stdout}\n{alive.stderr}")
     finally:
         cluster.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One Ray for a module's launches that need no embedded Ray of their own (starting one
+    is ~9 s of a tiny launch on 2 cores). Modules that need another shape (more CPUs, the
+    dashboard, this process attached as a driver) define their own `cluster`."""
+    from tests.ray_helpers import Cluster
+
+    c = Cluster(num_cpus=2)
+    try:
+        yield c
+    finally:
+        c.stop()

@@ -15,18 +15,7 @@ from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import read_jsonl
 from aec_dist.param_server.policy import staleness_bound
 from aec_dist.run.placement import LaunchError, with_learner_device
-from tests.ray_helpers import Cluster, launch, tiny
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    """One Ray for the launches that need no embedded Ray of their own (starting one is
-    ~9 s of a tiny launch on 2 cores)."""
-    c = Cluster(num_cpus=2)
-    try:
-        yield c
-    finally:
-        c.stop()
+from tests.ray_helpers import launch, tiny
 
 
 def test_embedded_run_to_completion(tmp_path):

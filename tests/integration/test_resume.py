@@ -16,21 +16,11 @@ from aec_dist.logs import read_jsonl
 from aec_dist.run.record import current_config
 from aec_dist.v1 import status_pb2 as pb
 from aec_dist.v1 import status_pb2_grpc as pb_grpc
-from tests.ray_helpers import Cluster, Output, grpc_address, launch, start_launch, tiny, wait_for
+from tests.ray_helpers import Output, grpc_address, launch, start_launch, tiny, wait_for
 
 # (a new crop every episode: 8 outcomes each, so two streams' first 4 draws coincide by chance 1 in 4096)
 DEFINITION = ["--seed", "3", "--reward", "old", "--ema-decay", "0.9", "--lr-schedule", "constant",
               "--episodes-per-texture", "1"]
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    """One Ray for the module's three launches (an embedded one is ~9 s of each)."""
-    c = Cluster(num_cpus=2)
-    try:
-        yield c
-    finally:
-        c.stop()
 
 
 @pytest.fixture(scope="module")
