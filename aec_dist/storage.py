@@ -193,13 +193,22 @@ class RunStorage:
         info = self.fs.get_file_info(self._path(name))
         return info.type == self._fs_module.FileType.File
 
-    def download(self, name: str, local: Path) -> None:
-        """One file, written to a temporary name and moved: an interrupted fetch leaves no partial file."""
+    def download(self, name: str, local: Path, tries: int = 3) -> None:
+        """One file, written to a temporary name and moved: an interrupted fetch leaves no partial file.
+        Read in one request: S3 and GCS serve one version of an object per request, while reads in
+        ranges can mix the old and the new copy of a checkpoint being replaced (seen in CI: a
+        torn 18 MB zip); a copy whose size changed under the read is fetched again."""
         local.parent.mkdir(parents=True, exist_ok=True)
         part = local.with_name(f".{local.name}.part")
-        with self.fs.open_input_stream(self._path(name)) as src, part.open("wb") as out:
-            while chunk := src.read(1 << 22):
-                out.write(chunk)
+        for _ in range(tries):
+            with self.fs.open_input_file(self._path(name)) as src:
+                size = src.size()
+                data = src.read()
+            if len(data) == size == self.fs.get_file_info(self._path(name)).size:
+                break
+        else:
+            raise StorageError(f"--storage {self.uri}: {name} changed under {tries} reads in a row")
+        part.write_bytes(data)
         part.replace(local)
 
     def download_run(self, run_dir: Path, skip: tuple[str, ...] = ()) -> list[str]:

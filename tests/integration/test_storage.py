@@ -53,6 +53,36 @@ def test_files_round_trip_through_a_local_storage_folder(tmp_path):
     assert (tmp_path / "back" / "checkpoint.pt").read_bytes() == b"x" * 10
 
 
+def test_a_copy_replaced_while_it_is_fetched_is_never_torn(tmp_path, s3_uri):
+    """A run keeps replacing its checkpoint in the bucket while a resume or a peek fetches it:
+    every fetch is one whole copy, never the head of one and the tail of the next (CI saw a
+    torn zip when the fetch read 4 MB ranges)."""
+    import threading
+
+    storage = RunStorage(s3_uri.replace("exp1", "torn"))
+    copies = {c: tmp_path / f"{c}.bin" for c in "ab"}
+    for c, path in copies.items():
+        path.write_bytes(c.encode() * (9 << 20))  # 9 MB: three 4 MB ranges under the old read
+    storage.upload(copies["a"], "checkpoint.pt")
+    stop = threading.Event()
+
+    def replace():
+        while not stop.is_set():
+            for path in copies.values():
+                storage.upload(path, "checkpoint.pt")
+
+    writer = threading.Thread(target=replace, daemon=True)
+    writer.start()
+    try:
+        for i in range(12):
+            storage.download("checkpoint.pt", tmp_path / "got" / "checkpoint.pt")
+            data = (tmp_path / "got" / "checkpoint.pt").read_bytes()
+            assert len(data) == 9 << 20 and data.count(data[:1]) == len(data), f"fetch {i} mixes two copies"
+    finally:
+        stop.set()
+        writer.join()
+
+
 @pytest.mark.slow
 def test_a_run_survives_the_loss_of_its_disk(tmp_path, s3_uri):
     """The disk (a pod's, a node's) is lost mid-run, with the launcher and its Ray (SIGKILL),
