@@ -2,7 +2,7 @@
 
     python -m aec_dist.evaluate CHECKPOINT_OR_RUN_DIR --out DIR [--stimuli DIR]
                                 [--runs RUN_DIR ...] [--n-stimuli N] [--test-stimuli N]
-                                [--weights tested|raw]
+                                [--weights tested|raw] [--test-only] [--no-animations]
 
 Runs the SPEC §9 protocol on the checkpoint's tested weights (the averaged ones of a run
 with --ema-decay; --weights raw: the raw ones, which act and compute rewards): the test
@@ -11,7 +11,8 @@ behaviour set, and the controlled-error set again with random weights, and write
 figures with the numbers behind each as JSON, plus index.html. Training curves come
 from the run directory's metrics.jsonl, and from every --runs directory (runs with the
 same reward are grouped: mean and spread over their seeds). --stimuli evaluates on the
-images of any folder instead of the built-in test set (generalisation to unseen images).
+images of any folder instead of the built-in test set (generalisation to unseen images);
+--test-only runs the test alone and writes test_error.json (about a quarter of the time).
 This module is the command line; the pipeline is aec_dist.report.
 """
 
@@ -28,7 +29,7 @@ from aec_dist.report.animations import animate
 from aec_dist.report.curves import training_curves
 from aec_dist.report.figures import draw
 from aec_dist.report.index import write_index
-from aec_dist.report.protocol import claims, policy_probabilities, run_protocol
+from aec_dist.report.protocol import claims, policy_probabilities, run_protocol, run_test
 from aec_dist.sim.head import JOINTS
 from aec_dist.sim.stimuli import StimulusError, StimulusSet
 
@@ -47,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="the tested policy's weights (averaged where the run kept them) or the raw ones")
     parser.add_argument("--no-animations", action="store_true",
                         help="leave out the behaviour GIFs (a third of the report's time on few stimuli)")
+    parser.add_argument("--test-only", action="store_true",
+                        help="the test alone (test_error.json, no sets, figures or GIFs): a checkpoint's numbers on "
+                             "other images in a fraction of the report's time")
     args = parser.parse_args(argv)
     try:
         ckpt = checkpoint.load(args.source)
@@ -68,8 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     source = Path(args.source)
     run_dirs = ([source] if source.is_dir() else [source.parent]) + [Path(r) for r in args.runs]
     weights, kind = ckpt.tested_weights(raw=args.weights == "raw")
+    sets = "" if args.test_only else f", the sets on {config.eval_stimuli} stimuli"
     print(f"evaluating {source} (version {ckpt.version}, {kind} weights): the test on {config.eval_large_stimuli} "
-          f"stimuli, the sets on {config.eval_stimuli} stimuli from {config.stimuli or 'the built-in set'}", flush=True)
+          f"stimuli{sets} from {config.stimuli or 'the built-in set'}", flush=True)
+    if args.test_only:
+        test = run_test(config, weights)
+        (out / "test_error.json").write_text(json.dumps(test) + "\n")
+        print_test(test, f"wrote {out / 'test_error.json'}")
+        return 0
     results = run_protocol(config, weights, config.eval_stimuli)
     curves = training_curves(run_dirs)
     for name, data in [("test_error", results["test_error"]), ("controlled_error_set", results["controlled"]),
@@ -83,10 +93,13 @@ def main(argv: list[str] | None = None) -> int:
         print("animations", flush=True)
         figures.update(animate(config, weights, out))
     write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}, {kind} weights")
-    t = results["test_error"]
-    print("test error: " + "  ".join(f"{j} {t[j]:.3f}" for j in JOINTS))
-    print(f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")
+    print_test(results["test_error"], f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")
     return 0
+
+
+def print_test(test: dict, wrote: str) -> None:
+    print("test error: " + "  ".join(f"{j} {test[j]:.3f}" for j in JOINTS))
+    print(wrote)
 
 
 if __name__ == "__main__":

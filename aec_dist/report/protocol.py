@@ -38,9 +38,7 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimu
     d = config.eval_distance
     try:
         if test is None:
-            print("test error", flush=True)
-            test = evaluation.test_error(env, agent, n_stimuli=test_stimuli or config.eval_large_stimuli, distance=d,
-                                         progress=Progress("test error"))
+            test = _test(env, agent, config, test_stimuli)
         print("controlled-error set", flush=True)
         controlled = evaluation.controlled_error_set(env, agent, n_stimuli=n_stimuli, distance=d,
                                                      progress=Progress("controlled errors"))
@@ -55,6 +53,21 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimu
     finally:
         env.close()
     return {"test_error": test, "controlled": controlled, "behaviour": behaviour, "random_controlled": random}
+
+
+def run_test(config: Config, weights: np.ndarray, test_stimuli: int | None = None) -> dict:
+    """The test alone (run_protocol's first part): a checkpoint's numbers, on other images too."""
+    env = BinocularHeadEnv(config)
+    try:
+        return _test(env, Agent.from_weights(weights, config.network), config, test_stimuli)
+    finally:
+        env.close()
+
+
+def _test(env: BinocularHeadEnv, agent: Agent, config: Config, test_stimuli: int | None) -> dict:
+    print("test error", flush=True)
+    return evaluation.test_error(env, agent, n_stimuli=test_stimuli or config.eval_large_stimuli,
+                                 distance=config.eval_distance, progress=Progress("test error"))
 
 
 def policy_probabilities(controlled: dict) -> dict:

@@ -7,12 +7,10 @@ import pytest
 from PIL import Image
 
 from aec_dist import evaluate
-from aec_dist.config import Config
 from aec_dist.interfaces import CURVE_BLOCK
 from aec_dist.learner import evaluation
 from aec_dist.learner.agent import Agent
 from aec_dist.learner.networks import AECNet
-from aec_dist.learner.trainer import Trainer
 from aec_dist.logs import JsonlLogger
 from aec_dist.report import animations, curves, protocol
 from aec_dist.sim.env import BinocularHeadEnv
@@ -23,18 +21,8 @@ FIGURES = ["reconstruction_vs_error.png", "reconstruction_by_scale.png", "policy
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    logger = JsonlLogger(run / "metrics.jsonl")
-    trainer = Trainer(Config(seed=2, batch_size=20, buffer_size=100, eval_stimuli=1, eval_large_stimuli=1, eval_every=2,
-                             torch_threads=1), logger)
-    try:
-        trainer.run(episodes=4, progress=False)
-        trainer.save(run / "checkpoint.pt")
-    finally:
-        logger.close()
-        trainer.close()
-    return run
+def run_dir(tiny_run):
+    return tiny_run.dir
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +42,7 @@ def test_every_figure_is_a_sensible_png(report):
             assert np.asarray(image.convert("L")).std() > 5  # not blank
     index = (report / "index.html").read_text()
     assert all(name in index for name in FIGURES) and "Test error" in index and "sub-pixel" in index
+    assert "averaged weights" in index  # the tested weights by default, and the report says so
 
 
 def test_json_equals_the_protocol_functions(run_dir, report):
@@ -87,16 +76,16 @@ def test_json_equals_the_protocol_functions(run_dir, report):
     assert "range (71 px) after about 18 iterations" in (report / "index.html").read_text()
 
 
-def test_weights_raw_reports_the_raw_weights_not_the_averaged_ones(run_dir, tmp_path, capsys):
+def test_weights_raw_tests_the_raw_weights_not_the_averaged_ones(run_dir, tmp_path, capsys):
     from aec_dist.learner import checkpoint
 
     ckpt = checkpoint.load(run_dir)
     assert not np.array_equal(ckpt.weights, ckpt.averaged)
     out = tmp_path / "raw"
-    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1", "--weights", "raw",
-                          "--no-animations"]) == 0
-    assert "raw weights" in capsys.readouterr().out
-    assert "raw weights" in (out / "index.html").read_text() and not list(out.glob("*.gif"))
+    assert evaluate.main([str(run_dir), "--out", str(out), "--n-stimuli", "1", "--weights", "raw", "--test-only"]) == 0
+    printed = capsys.readouterr().out
+    assert "raw weights): the test on 1 stimuli from" in printed and "the sets" not in printed
+    assert [p.name for p in out.iterdir()] == ["test_error.json"]  # --test-only: the test alone
     env = BinocularHeadEnv(ckpt.config.replace(eval_stimuli=1, eval_large_stimuli=1))
     try:
         assert json.loads((out / "test_error.json").read_text()) == \

@@ -50,10 +50,18 @@ def test_bad_input_is_one_line_and_exit_2_with_nothing_written(cwd, capsys, flag
     (["--workers", "two"], "argument --workers: invalid int value: 'two'"),
     (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
 ])
-def test_a_bad_flag_is_one_line_not_the_usage_block(flags, message):
-    out = subprocess.run([sys.executable, "-m", "aec_dist.launch", *flags], capture_output=True, text=True)
-    assert out.returncode == 2 and out.stderr.count("\n") == 1 and message in out.stderr, out.stderr
-    assert "(see --help)" in out.stderr and not out.stdout
+def test_a_bad_flag_is_one_line_not_the_usage_block(flags, message, capsys):
+    with pytest.raises(SystemExit) as exit:  # argparse's own exit, with its one line
+        launch.main(flags)
+    out = capsys.readouterr()
+    assert exit.value.code == 2
+    assert out.err.count("\n") == 1 and message in out.err and "(see --help)" in out.err and not out.out, out.err
+
+
+def test_a_bad_flag_exits_2_from_the_command_line():
+    """The same through `python -m` (main's code becomes the process's exit status)."""
+    out = subprocess.run([sys.executable, "-m", "aec_dist.launch", "--workers", "two"], capture_output=True, text=True)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "invalid int value: 'two'" in out.stderr, out.stderr
 
 
 def test_reads_need_the_token_beyond_loopback_unless_opened():

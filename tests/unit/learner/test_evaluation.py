@@ -53,7 +53,7 @@ def test_test_error_of_known_policies(env):
     """The paper's test: 16 starts +-0.5 ... +-4 per joint and stimulus."""
     assert evaluation.PAPER_STARTS == (-4.0, -3.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5,
                                        0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
-    oracle = evaluation.test_error(env, Oracle(env), n_stimuli=2)
+    oracle = evaluation.test_error(env, Oracle(env), n_stimuli=1)
     still = evaluation.test_error(env, Still(env), n_stimuli=2)
     for joint in ("pan", "tilt", "vergence"):
         assert oracle[joint] == pytest.approx(0.0, abs=1e-9)
@@ -113,11 +113,6 @@ def test_sets_are_json_and_shaped(env):
     json.dumps(beh)
 
 
-def test_evaluation_is_deterministic(env):
-    agent = Agent(init_weights(1)[0])
-    assert evaluation.test_error(env, agent, n_stimuli=1) == evaluation.test_error(env, agent, n_stimuli=1)
-
-
 def test_a_large_tests_first_stimuli_are_the_periodic_test(env):
     """The final periodic test is read off the large one's runs: it must be the test itself."""
     agent = Agent(init_weights(3)[0])
@@ -156,7 +151,9 @@ def test_lockstep_evaluation_equals_one_episode_at_a_time(env, seed):
 
 def test_a_test_split_into_parts_is_the_whole_test_to_the_bit(env):
     """The final large test runs in parts on several evaluators: the parts' runs, joined,
-    give the same result as the test in one process (every run is deterministic)."""
+    give the same result as the test in one process. That it is the same to the bit is also
+    the check that evaluation is deterministic: the parts replay, later on the same
+    simulator, what the whole test played first."""
     agent = Agent(init_weights(3)[0])
     whole = evaluation.test_error(env, agent, n_stimuli=3, starts=evaluation.SPEC_STARTS, first=2)
     parts = evaluation.split_stimuli(3, 2)

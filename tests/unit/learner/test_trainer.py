@@ -4,9 +4,8 @@ import numpy as np
 
 from aec_dist.config import Config
 from aec_dist.learner.trainer import Trainer
-from aec_dist.logs import read_jsonl, run_logger
-
-TINY = dict(batch_size=20, buffer_size=100, eval_stimuli=1, eval_large_stimuli=1, eval_every=2, torch_threads=1)
+from aec_dist.logs import read_jsonl
+from tests.unit.conftest import TINY
 
 
 def test_same_seed_same_weights():
@@ -22,40 +21,29 @@ def test_same_seed_same_weights():
         b.close()
 
 
-def test_run_logs_losses_errors_and_speed(tmp_path):
-    logger = run_logger(tmp_path, tensorboard=True)
-    trainer = Trainer(Config(seed=1, **TINY), logger)
-    try:
-        result = trainer.run(episodes=4, progress=False)
-    finally:
-        trainer.close()
-        logger.close()
-    assert result["episode"] == 4 and set(result) >= {"pan", "tilt", "vergence"}
-    records = list(read_jsonl(tmp_path / "metrics.jsonl"))
+def test_run_logs_losses_errors_and_speed(tiny_run):
+    assert tiny_run.last_test["episode"] == 4 and set(tiny_run.last_test) >= {"pan", "tilt", "vergence"}
+    records = list(read_jsonl(tiny_run.dir / "metrics.jsonl"))
     train = [r for r in records if "losses/ae_parvo" in r]
     tests = [r for r in records if "errors/test_pan" in r]
     assert [r["step"] for r in train] == [1, 2, 3, 4]
     assert [r["step"] for r in tests] == [0, 2, 4]  # before training, every 2 episodes, at the end
     assert all(r["perf/update_s"] > 0 for r in train)
-    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tensorboard").iterdir())
+    assert any(p.name.startswith("events.out.tfevents") for p in (tiny_run.dir / "tensorboard").iterdir())
 
 
-def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tmp_path):
-    logger = run_logger(tmp_path, tensorboard=False)
-    trainer = Trainer(Config(seed=2, ema_decay=0.9, eval_raw=True, **TINY), logger)
-    try:
-        trainer.run(episodes=4, progress=False)
-        ckpt = trainer.checkpoint()
-    finally:
-        trainer.close()
-        logger.close()
-    records = list(read_jsonl(tmp_path / "metrics.jsonl"))
+def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tiny_run):
+    from aec_dist.learner import checkpoint
+
+    ckpt = checkpoint.load(tiny_run.dir)
+    records = list(read_jsonl(tiny_run.dir / "metrics.jsonl"))
     periodic = [r for r in records if "errors/test_pan" in r]
     large = [r for r in records if "errors/large_test_pan" in r]
     assert [r["step"] for r in periodic] == [0, 2, 4] and [r["step"] for r in large] == [4]
     assert all("errors/test_raw_pan_ci_hi" in r for r in periodic) and "errors/large_test_raw_tilt" in large[0]
-    assert ckpt.averaged is not None and not np.array_equal(ckpt.averaged, ckpt.weights)
-    assert trainer.last_test["weights"] == "averaged" and trainer.last_test["large"]
+    assert ckpt.config.ema_decay == 0.9 and ckpt.averaged is not None
+    assert not np.array_equal(ckpt.averaged, ckpt.weights)
+    assert tiny_run.last_test["weights"] == "averaged" and tiny_run.last_test["large"]
 
 
 def test_a_run_checkpointed_and_restored_is_the_run_bit_for_bit(tmp_path):
