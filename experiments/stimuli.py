@@ -116,14 +116,17 @@ def main() -> None:
     arms = [arm_summary("default", default_trials())]
     for arm in args.arms:
         commit = (arm / "commit.txt").read_text().strip() if (arm / "commit.txt").is_file() else "unknown"
-        trials = []
-        for run_dir in sorted((arm / "trials").iterdir()):
+        # the arm's trials recorded before (their run directories may be gone: a sweep
+        # continued in another session, on another machine), then those finished here
+        by_seed = {t["seed"]: t for t in (json.loads(p.read_text()) for p in sorted(args.out.glob(f"{arm.name}-s*.json")))}
+        for run_dir in sorted((arm / "trials").iterdir()) if (arm / "trials").is_dir() else []:
             if not (run_dir / TRIAL_FILE).is_file():
                 print(f"{arm.name}/{run_dir.name}: not finished, left out")
                 continue
             t = {**trial_record(run_dir), "commit": commit}
             (args.out / f"{arm.name}-s{t['seed']}.json").write_text(json.dumps(t, indent=1) + "\n")
-            trials.append(t)
+            by_seed[t["seed"]] = t
+        trials = [by_seed[seed] for seed in sorted(by_seed)]
         if trials:
             arms.append(arm_summary(arm.name, trials))
     summary = {"arms": arms}
