@@ -100,6 +100,14 @@ def test_one_worker_without_staleness_equals_the_single_process_trainer(tmp_path
              "--mode", mode, "--shards", str(shards), "--precision", "fp32", "--run-dir", "run", *tiny()]
     out = launch(flags, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
+    if mode == "learner":  # the learner computes every update: never stale, its timings, none of a worker's
+        # (that it learns at the default batch over 200 episodes: python -m experiments.learner_mode)
+        assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
+        assert "updates on cpu " in out.stdout  # no GPU here: --learner-device auto resolves to the CPU
+        applied = [r for r in read_jsonl(tmp_path / "run" / "metrics.jsonl") if r.get("applied")]
+        assert len(applied) == 5 and all(r["perf/staleness"] == 0 for r in applied)
+        assert all("perf/learner_update_s" in r and "perf/queue_s" in r and "perf/acting_lag" in r for r in applied)
+        assert not any("perf/gradient_s" in r for r in applied)
     distributed = checkpoint.load(tmp_path / "run")
     trainer = Trainer(Config(seed=7, batch_size=20, buffer_size=100, torch_threads=1, precision="fp32"))
     try:
@@ -125,44 +133,6 @@ def test_a_run_the_cluster_cannot_hold_is_a_clear_error(tmp_path, flags, code, m
     assert message in out.stderr
     if code == 2:
         assert out.stderr.count("error:") == 1 and not (tmp_path / "run" / "grpc_token").exists()
-
-
-@pytest.mark.slow
-def test_a_learner_mode_run_learns(tmp_path):
-    """Workers push episodes, the learner computes every update (real batches of 200):
-    within 200 episodes the losses fall and the test error falls below that of the run's
-    own random initial weights (seed 1, the default: 10.1 / 5.0 / 20.0 px on 4 stimuli,
-    its untrained policy drives the eyes to their limits). (Not so for every seed: seed
-    3's untrained policy scores 3.0 / 4.3 / 3.9, below a trained one's until ~1 500
-    episodes, in either mode.)"""
-    from aec_dist.learner.agent import Agent
-    from aec_dist.learner.evaluation import test_error
-    from aec_dist.learner.networks import init_weights
-    from aec_dist.sim.env import BinocularHeadEnv
-
-    out = launch(["--workers", "1", "--mode", "learner", "--episodes", "200", "--eval-every", "0", "--eval-stimuli",
-                  "4", "--eval-large-stimuli", "4", "--seed", "1", "--no-tensorboard", "--run-dir", "run"],
-                 cwd=tmp_path, timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "learner backlog" in out.stdout and "staleness mean" not in out.stdout
-    assert "updates on cpu " in out.stdout  # no GPU here: --learner-device auto resolves to the CPU
-    records = list(read_jsonl(tmp_path / "run" / "metrics.jsonl"))
-    applied = [r for r in records if r.get("applied")]
-    assert len(applied) == 200 and all(r["perf/staleness"] == 0 for r in applied)  # never stale
-    assert all("perf/learner_update_s" in r and "perf/queue_s" in r and "perf/acting_lag" in r for r in applied)
-    assert not any("perf/gradient_s" in r for r in applied)  # no gradient computed on the worker
-    trained = [r for r in records if "errors/test_pan" in r][-1]
-    env = BinocularHeadEnv(Config(seed=1, eval_stimuli=4))
-    untrained = test_error(env, Agent(init_weights(1)[0]), n_stimuli=4)
-    env.close()
-    joints = ("pan", "tilt", "vergence")
-    assert trained["eval/version"] == 200
-    assert sum(trained[f"errors/test_{j}"] for j in joints) < sum(untrained[j] for j in joints), (trained, untrained)
-    assert trained["errors/test_vergence"] < untrained["vergence"], (trained, untrained)
-    for loss, factor in (("losses/ae_magno", 0.6), ("losses/ae_parvo", 0.6), ("losses/critic_vergence", 0.8)):
-        first = np.mean([r[loss] for r in applied[:20]])
-        last = np.mean([r[loss] for r in applied[-20:]])
-        assert last < factor * first, (loss, first, last)
 
 
 def test_the_learner_device_is_resolved_for_the_launchers_node():
