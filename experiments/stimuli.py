@@ -69,7 +69,7 @@ def arm_summary(name: str, trials: list[dict]) -> dict:
                                   for t in trials])) for j in JOINTS}
 
     out = {"arm": name, "stimuli": trials[0]["own"]["stimuli"], "seeds": [t["seed"] for t in trials],
-           "commit": trials[0].get("commit", "unknown"),
+           "commit": " ".join(sorted({t.get("commit", "unknown") for t in trials})),
            "cpu": trials[0]["machine"]["cpu"] if trials[0].get("machine") else "unknown", "own": mean("own")}
     for where in (BUILTIN, MCGILL):
         if all(where in t["tests"] for t in trials):
