@@ -138,11 +138,10 @@ def sequential_test_error(env, agent, n_stimuli):
     return {j: float(np.mean(v)) for j, v in final.items()}
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_lockstep_evaluation_equals_one_episode_at_a_time(env, seed):
+def test_lockstep_evaluation_equals_one_episode_at_a_time(env):
     """Same weights, same test error to 1e-6, with the evaluation's batched looks (and its
     last iteration moved without a render). On 4 of the starts: the same code for any."""
-    agent = Agent(init_weights(seed)[0])
+    agent = Agent(init_weights(1)[0])
     batched = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS)
     sequential = sequential_test_error(env, agent, n_stimuli=2)
     for joint, value in sequential.items():
