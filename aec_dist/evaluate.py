@@ -12,7 +12,7 @@ figures with the numbers behind each as JSON, plus index.html. Training curves c
 from the run directory's metrics.jsonl, and from every --runs directory (runs with the
 same reward are grouped: mean and spread over their seeds). --stimuli evaluates on the
 images of any folder instead of the built-in test set (generalisation to unseen images);
---test-only runs the test alone and writes test_error.json (about a quarter of the time).
+--test-only runs the test alone and writes test_error.json (no sets, figures or GIFs).
 This module is the command line; the pipeline is aec_dist.report.
 """
 
@@ -49,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-animations", action="store_true",
                         help="leave out the behaviour GIFs (a third of the report's time on few stimuli)")
     parser.add_argument("--test-only", action="store_true",
-                        help="the test alone (test_error.json, no sets, figures or GIFs): a checkpoint's numbers on "
-                             "other images in a fraction of the report's time")
+                        help="the test alone (test_error.json, no sets, figures or GIFs): a checkpoint's numbers, "
+                             "on other images with --stimuli")
     args = parser.parse_args(argv)
     try:
         ckpt = checkpoint.load(args.source)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.test_only:
         test = run_test(config, weights)
         (out / "test_error.json").write_text(json.dumps(test) + "\n")
-        print_test(test, f"wrote {out / 'test_error.json'}")
+        _print_test(test, f"wrote {out / 'test_error.json'}")
         return 0
     results = run_protocol(config, weights, config.eval_stimuli)
     curves = training_curves(run_dirs)
@@ -93,11 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         print("animations", flush=True)
         figures.update(animate(config, weights, out))
     write_index(out, figures, results, curves, f"checkpoint {source}, version {ckpt.version}, {kind} weights")
-    print_test(results["test_error"], f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")
+    _print_test(results["test_error"], f"wrote {len(figures)} figures, their JSON and {out / 'index.html'}")
     return 0
 
 
-def print_test(test: dict, wrote: str) -> None:
+def _print_test(test: dict, wrote: str) -> None:
     print("test error: " + "  ".join(f"{j} {test[j]:.3f}" for j in JOINTS))
     print(wrote)
 

@@ -197,7 +197,7 @@ class RunStorage:
         """One file, written to a temporary name and moved: an interrupted fetch leaves no partial file.
         Read in one request: S3 and GCS serve one version of an object per request, while reads in
         ranges can mix the old and the new copy of a checkpoint being replaced (seen in CI: a
-        torn 18 MB zip); a copy whose size changed under the read is fetched again."""
+        torn zip); a copy whose size changed under the read is fetched again."""
         local.parent.mkdir(parents=True, exist_ok=True)
         part = local.with_name(f".{local.name}.part")
         for _ in range(tries):
