@@ -59,18 +59,20 @@ def main() -> int:
                      "last_20": float(np.mean([r[loss] for r in applied[-20:]])), "factor": factor}
               for loss, factor in LOSSES.items()}
     test = {j: {"trained": trained[f"errors/test_{j}"], "untrained": untrained[j]} for j in JOINTS}
-    claims = {"updates": len(applied), "never_stale": all(r["perf/staleness"] == 0 for r in applied),
+    claims = {"one_update_per_episode": len(applied) == args.episodes,
+              "never_stale": all(r["perf/staleness"] == 0 for r in applied),
               "losses_fall": all(v["last_20"] < v["factor"] * v["first_20"] for v in losses.values()),
               "test_below_untrained": sum(t["trained"] for t in test.values()) < sum(t["untrained"] for t in test.values())
               and test["vergence"]["trained"] < test["vergence"]["untrained"]}
     path = write_result(f"learning/learner-mode-s{args.seed}", {"seed": args.seed, "episodes": args.episodes,
+                                                               "updates": len(applied),
                                                                "losses": losses, "test": test, "claims": claims})
     for loss, v in losses.items():
         print(f"{loss}: {v['first_20']:.4g} -> {v['last_20']:.4g} (needs < {v['factor']}x)")
     print("test error, trained / untrained: " + "  ".join(
         f"{j} {t['trained']:.2f} / {t['untrained']:.2f}" for j, t in test.items()))
     print(f"claims: {claims}; wrote {path}")
-    return 0 if all(claims.values()) and claims["updates"] == args.episodes else 1
+    return 0 if all(claims.values()) else 1
 
 
 if __name__ == "__main__":
