@@ -231,13 +231,15 @@ class Output:
 
 
 HANG_GUARD_S = 300.0
+"""How long wait_for waits: a hang guard, never a verdict on speed (a run's start and first
+episodes took > 120 s on a 2-core machine busy with another training run), so only a run
+that stopped moving fails it. The callers give no timeout of their own: one under this would
+only look like a limit."""
 
 
-def wait_for(predicate, timeout: float, interval: float = 0.5, what: str = "condition"):
-    """The predicate's first true value. The timeout is a hang guard, never a verdict on
-    speed: at least HANG_GUARD_S (a run's start and first episodes took > 120 s on a 2-core
-    machine busy with another training run), so only a run that stopped moving fails it."""
-    timeout = max(timeout, HANG_GUARD_S)
+def wait_for(predicate, what: str = "condition", interval: float = 0.5):
+    """The predicate's first true value, within HANG_GUARD_S."""
+    timeout = HANG_GUARD_S
     deadline = time.time() + timeout
     while time.time() < deadline:
         value = predicate()

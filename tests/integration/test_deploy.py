@@ -127,7 +127,7 @@ def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
         return out.stdout + out.stderr  # the CLI reports through its logger, on stderr
 
     final = wait_for(lambda: (text := job_status()) and re.search(r"succeeded|failed|stopped", text, re.I) and text,
-                     240, interval=2, what="the job to end")
+                     interval=2, what="the job to end")
     assert re.search("succeeded", final, re.I), final
     logs = ray_cli("job", "logs", "--address", api, "aec-test").stdout
     assert "final test error" in logs and "episodes 8/8" in logs
@@ -152,7 +152,7 @@ def test_two_nodes_then_one(cluster, tmp_path):
 
     try:
         s = wait_for(lambda: (st := grpc_status(stub)) and len(st.workers) == 2 and all(w.episodes >= 2 for w in st.workers)
-                     and st, 180, what="both workers training")
+                     and st, what="both workers training")
         nodes = {w.node_id for w in s.workers}
         assert len(nodes) == 2  # one worker on each node
         listed = json.loads(ray_cli("list", "actors", "--address", f"http://127.0.0.1:{cluster.dashboard_port}",
@@ -171,10 +171,10 @@ def test_two_nodes_then_one(cluster, tmp_path):
             return next((w for w in st.workers if w.index == victim), None) if st else None
 
         lost = wait_for(lambda: (st := grpc_status(stub)) and worker(st) and f"its node {node2[:12]} died" in worker(st).last_loss
-                        and st, 150, what="the dead node's worker to be reported lost")
+                        and st, what="the dead node's worker to be reported lost")
         episodes_then = lost.episodes
         back = wait_for(lambda: (st := grpc_status(stub)) and worker(st).state == "running" and worker(st).node_id != node2
-                        and st.episodes > episodes_then + 5 and st, 240, what="training to go on")
+                        and st.episodes > episodes_then + 5 and st, what="training to go on")
         # The worker process was restarted elsewhere; the parameter server never went away.
         assert worker(back).restarts >= 1 and back.server_restarts == 0 and proc.poll() is None
         assert worker(back).last_loss == worker(lost).last_loss  # what happened stays visible

@@ -32,8 +32,8 @@ def run(cluster, tmp_path_factory, request):
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
                          "--checkpoint-every", "5", "--mode", request.param, "--run-dir", "run", *tiny()], cwd=cwd)
     info = wait_for(lambda: (cwd / "run" / "run.json").is_file() and json.loads((cwd / "run" / "run.json").read_text()),
-                    60, what="run.json")
-    server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")
+                    what="run.json")
+    server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), what="the parameter server")
     yield {"proc": proc, "output": Output(proc), "cwd": cwd, "run_id": info["run_id"], "server": server}
     if proc.poll() is None:
         proc.kill()
@@ -52,7 +52,7 @@ def status(run):
 
 
 def test_joins_the_running_cluster_and_trains(run):
-    s = wait_for(lambda: (st := status(run)).episodes >= 10 and st, 120, what="10 episodes")
+    s = wait_for(lambda: (st := status(run)).episodes >= 10 and st, what="10 episodes")
     assert set(s.workers) == {0, 1} and all(w.state == "running" for w in s.workers.values())
 
 
@@ -61,28 +61,28 @@ def test_a_killed_worker_is_restarted_with_its_buffer(run):
     victim = before.workers[0]
     os.kill(victim.pid, signal.SIGKILL)
     after = wait_for(lambda: (st := status(run)).workers[0].restarts == 1 and st.workers[0].pid != victim.pid and st,
-                     120, what="the worker's restart")
+                     what="the worker's restart")
     # Lost: at most the episode in flight. Its buffer came back from the server's mirror.
     assert after.workers[0].restored_transitions >= min(100, 10 * victim.episodes)
     resumed = wait_for(lambda: (st := status(run)).workers[0].episodes >= victim.episodes + 3 and st,
-                       120, what="the restarted worker to push again")
+                       what="the restarted worker to push again")
     assert resumed.episodes > before.episodes
     assert run["proc"].poll() is None
     # the run's own line for it: which one, what it lost, that it is back
     line = r"^worker 0 back \(restart 1, pid \d+\): lost its episode in flight; replay buffer restored from the " \
            r"server \(\d+ transitions\)$"
-    wait_for(lambda: re.search(line, run["output"].text(), re.M), 30, what="the launch's line for it")
+    wait_for(lambda: re.search(line, run["output"].text(), re.M), what="the launch's line for it")
 
 
 def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
-    before = wait_for(lambda: (st := status(run)).last_checkpoint.version >= 5 and st, 120, what="a checkpoint")
+    before = wait_for(lambda: (st := status(run)).last_checkpoint.version >= 5 and st, what="a checkpoint")
     os.kill(before.server_pid, signal.SIGKILL)
-    after = wait_for(lambda: (st := status(run)).server_incarnation != before.server_incarnation and st, 120,
+    after = wait_for(lambda: (st := status(run)).server_incarnation != before.server_incarnation and st,
                      what="the server's restart")
     assert after.weight_version >= before.last_checkpoint.version  # never back past the checkpoint
     assert after.server_restarts == before.server_restarts + 1
     assert after.restored_from.endswith("checkpoint.pt")
-    carried_on = wait_for(lambda: (st := status(run)).episodes >= after.episodes + 5 and st, 120,
+    carried_on = wait_for(lambda: (st := status(run)).episodes >= after.episodes + 5 and st,
                           what="the workers to carry on")
     # Every worker had an episode in flight on the old incarnation's weights: dropped, not applied.
     assert carried_on.updates_dropped["restart"] >= 1 and run["proc"].poll() is None
@@ -99,7 +99,7 @@ def test_a_killed_parameter_server_restarts_from_its_checkpoint(run):
     line = (rf"^parameter server restarted \(restart {after.server_restarts}, pid {after.server_pid}\) from the "
             rf"checkpoint at version "
             rf"{after.weight_version}: \d+ updates lost since, \d+ pushes dropped \(computed on the lost weights\)$")
-    wait_for(lambda: re.search(line, run["output"].text(), re.M), 30, what="the launch's line for the restart")
+    wait_for(lambda: re.search(line, run["output"].text(), re.M), what="the launch's line for the restart")
     assert "A worker died or was killed" not in run["output"].text()
 
 
@@ -126,22 +126,22 @@ def test_a_killed_weight_shard_restarts_the_server_while_workers_and_evaluations
     output = Output(proc)
     try:
         info = wait_for(lambda: (tmp_path / "run" / "run.json").is_file()
-                        and json.loads((tmp_path / "run" / "run.json").read_text()), 60, what="run.json")
-        server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), 60, what="the parameter server")
+                        and json.loads((tmp_path / "run" / "run.json").read_text()), what="run.json")
+        server = wait_for(lambda: _actor(f"aec-param-server-{info['run_id']}"), what="the parameter server")
 
         def tests_logged():
             log = tmp_path / "run" / "metrics.jsonl"
             return [r for r in read_jsonl(log) if "errors/test_pan" in r] if log.is_file() else []
 
         before = wait_for(lambda: (st := ray.get(server.status.remote())).last_checkpoint.version >= 5
-                          and tests_logged() and st, 240, what="a checkpoint and a test")
+                          and tests_logged() and st, what="a checkpoint and a test")
         os.kill(before.shards[1]["pid"], signal.SIGKILL)
         after = wait_for(lambda: (st := _try_status(server)) and st.server_incarnation != before.server_incarnation
-                         and st.episodes > before.episodes + 3 and st, 240, what="the server's restart, and training")
+                         and st.episodes > before.episodes + 3 and st, what="the server's restart, and training")
         assert not {s["pid"] for s in after.shards} & {s["pid"] for s in before.shards}  # new shards
         assert all(w.restarts == 0 for w in after.workers.values())  # no worker died of it
         n = len(tests_logged())
-        wait_for(lambda: len(tests_logged()) >= n + 1, 240, what="an evaluation after the restart")
+        wait_for(lambda: len(tests_logged()) >= n + 1, what="an evaluation after the restart")
         assert proc.poll() is None
     finally:
         proc.send_signal(signal.SIGINT)

@@ -33,7 +33,7 @@ def test_a_second_launch_into_a_run_directory_in_use_is_refused(tmp_path):
                          cwd=tmp_path)
     try:
         token_file = tmp_path / "run" / "grpc_token"
-        wait_for(lambda: (tmp_path / "run" / "metrics.jsonl").is_file(), 120, what="the first run to train")
+        wait_for(lambda: (tmp_path / "run" / "metrics.jsonl").is_file(), what="the first run to train")
         token = token_file.read_text()
         second = launch(["--workers", "1", "--episodes", "4", "--run-dir", "run", *tiny()], cwd=tmp_path, timeout=60)
         assert second.returncode == 2 and "is in use by a running launch (pid" in second.stderr, second.stderr
@@ -51,7 +51,7 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     try:
         # killed after its second checkpoint, with steps logged past it
         wait_for(lambda: (run_dir / "checkpoint.pt").is_file() and checkpoint.load(run_dir).version >= 80
-                 and len(applied_steps(run_dir)) >= checkpoint.load(run_dir).version + 10, 240,
+                 and len(applied_steps(run_dir)) >= checkpoint.load(run_dir).version + 10,
                  what="a checkpoint at version 80 and steps past it")
     finally:
         killed.kill()  # SIGKILL: no final checkpoint, no cleanup
@@ -67,7 +67,7 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
                             "--run-dir", "run", "--resume", "run", *flags], cwd=tmp_path)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target and st.latest_test.available, 240,
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target and st.latest_test.available,
                  what="the resumed run to train on and test")
         history = stub.GetHistory(pb.GetHistoryRequest(), timeout=10)
     finally:
@@ -133,7 +133,7 @@ def test_a_worker_that_fails_at_start_ends_the_run_with_a_clear_error_and_a_chec
                          "--run-dir", "run", *tiny()], cwd=tmp_path)
     try:
         # The token is written once the inputs are checked, seconds before any actor starts.
-        wait_for(lambda: (tmp_path / "run" / "grpc_token").is_file(), 60, what="the inputs to be checked")
+        wait_for(lambda: (tmp_path / "run" / "grpc_token").is_file(), what="the inputs to be checked")
         shutil.rmtree(stimuli)
         out, _ = proc.communicate(timeout=180)
     finally:
@@ -156,16 +156,16 @@ def test_a_full_disk_while_checkpointing_keeps_the_last_checkpoint_and_says_so(t
                          "--run-dir", "run", *flags], cwd=tmp_path)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 10 and st, 180,
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 10 and st,
                           what="a first checkpoint")
         limit = 8 * 2**20
         resource.prlimit(before.server_pid, resource.RLIMIT_FSIZE, (limit, limit))
-        failed = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.error and st, 180,
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.error and st,
                           what="a checkpoint to fail")
         assert "not saved" in failed.last_checkpoint.error
         saved = checkpoint.load(run_dir)  # intact, at the version the status names
         assert saved.version == failed.last_checkpoint.version >= before.last_checkpoint.version
-        wait_for(lambda: (st := grpc_status(stub)) and st.episodes > failed.episodes + 5, 120,
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes > failed.episodes + 5,
                  what="training to go on")
     finally:
         proc.send_signal(signal.SIGINT)
@@ -184,14 +184,14 @@ def test_a_killed_evaluator_comes_back_and_evaluations_go_on(tmp_path):
             if (run_dir / "metrics.jsonl").is_file() else []
 
     try:
-        wait_for(lambda: len(tests_logged()) >= 1, 180, what="a first evaluation")
+        wait_for(lambda: len(tests_logged()) >= 1, what="a first evaluation")
         def evaluator():  # this run's: a process of its embedded Ray, below the launcher
             return next((p for p, cmd in descendants(proc.pid).items() if cmd.startswith("ray::Evaluator")), None)
 
-        victim = wait_for(evaluator, 30, what="the evaluator's process")
+        victim = wait_for(evaluator, what="the evaluator's process")
         os.kill(victim, signal.SIGKILL)
         n = len(tests_logged())
-        wait_for(lambda: len(tests_logged()) >= n + 2, 240, what="evaluations after the kill")
+        wait_for(lambda: len(tests_logged()) >= n + 2, what="evaluations after the kill")
         assert evaluator() not in (None, victim)
     finally:
         proc.send_signal(signal.SIGINT)
@@ -210,11 +210,11 @@ def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_p
                          "--run-dir", "run", *flags], cwd=tmp_path)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st, 180,
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st,
                           what="a first checkpoint")
         limit = (run_dir / "metrics.jsonl").stat().st_size + 40_000  # ~20 more records
         resource.prlimit(before.server_pid, resource.RLIMIT_FSIZE, (limit, limit))
-        failed = wait_for(lambda: (st := grpc_status(stub)) and st.writer_error and st, 180,
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.writer_error and st,
                           what="the log to fail")
         assert "the run's log cannot be written" in failed.writer_error and "wait in memory" in failed.writer_error
         out, _ = proc.communicate(timeout=180)  # it stops by itself
@@ -243,7 +243,7 @@ def test_a_restarted_server_that_cannot_read_its_checkpoint_fails_loudly(tmp_pat
                          "--run-dir", "run", *flags], cwd=tmp_path)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st, 180,
+        before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st,
                           what="a first checkpoint")
         damaged = (run_dir / "checkpoint.pt").read_bytes()[:1000]
         (run_dir / "checkpoint.pt").write_bytes(damaged)

@@ -32,10 +32,10 @@ def run(cluster, tmp_path_factory):
     address = grpc_address(flags)
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
                          "--run-dir", "run", *flags], cwd=cwd)
-    wait_for(lambda: (cwd / "run" / "grpc_token").is_file(), 60, what="the token")
+    wait_for(lambda: (cwd / "run" / "grpc_token").is_file(), what="the token")
     channel = grpc.insecure_channel(address)
     stub = pb_grpc.StatusServiceStub(channel)
-    wait_for(lambda: _status(stub).episodes >= 5, 180, what="5 episodes")
+    wait_for(lambda: _status(stub).episodes >= 5, what="5 episodes")
     token = (cwd / "run" / "grpc_token").read_text().strip()
     yield {"proc": proc, "cwd": cwd, "stub": stub, "address": address, "token": token}
     channel.close()
@@ -87,7 +87,7 @@ def test_a_run_grows_shrinks_and_reports_each_change_without_losing_an_applied_g
     assert (reply.workers, list(reply.added), list(reply.removed), reply.staleness_bound) == (3, [2], [], 17)
     new = list(reply.added)  # a new index: its own seed stream
     s = wait_for(lambda: (st := _status(run["stub"])) and any(w.index == new[0] and w.episodes >= 3
-                                                             for w in st.workers) and st, 180,
+                                                             for w in st.workers) and st,
                  what="the added worker to push")
     assert s.workers_target == 3 and s.staleness.bound == 17
     # the status CLI, as a user would resize
@@ -98,7 +98,7 @@ def test_a_run_grows_shrinks_and_reports_each_change_without_losing_an_applied_g
     assert cli.stdout.startswith("workers 10, added [") and "staleness bound 38" in cli.stdout
     before = _status(run["stub"])
     s = wait_for(lambda: (st := _status(run["stub"])) and len(_running(st)) == 10
-                 and all(w.episodes >= 2 for w in st.workers if w.state == "running") and st, 300,
+                 and all(w.episodes >= 2 for w in st.workers if w.state == "running") and st,
                  what="all 10 workers to push")
     assert s.updates_dropped["stale"] == 0, s.updates_dropped  # the old fixed bound 8 dropped ~35 % at 12
     assert s.staleness.bound == 38 and s.staleness.max <= 38
@@ -110,9 +110,9 @@ def test_a_run_grows_shrinks_and_reports_each_change_without_losing_an_applied_g
     assert reply.workers == 1 and len(reply.removed) == 9 and 0 not in reply.removed
     # the bound comes down once the removed workers' last pushes are handled
     s = wait_for(lambda: (st := _status(run["stub"])) and _running(st) == [0] and st.workers_target == 1
-                 and sum(w.state == "removed" for w in st.workers) == 9 and st, 180, what="9 workers removed")
+                 and sum(w.state == "removed" for w in st.workers) == 9 and st, what="9 workers removed")
     assert s.staleness.bound == 11
-    later = wait_for(lambda: (st := _status(run["stub"])).episodes >= s.episodes + 5 and st, 180,
+    later = wait_for(lambda: (st := _status(run["stub"])).episodes >= s.episodes + 5 and st,
                      what="worker 0 to train on alone")
     assert later.updates_dropped["stale"] == 0
     assert all(w.state == "removed" for w in later.workers if w.index != 0)

@@ -54,7 +54,7 @@ def continued(first, cluster) -> dict:
     proc = start_launch(["--resume", "a", "--run-dir", "b", "--episodes", "16", *flags], cwd=first)
     output = Output(proc)
     token = wait_for(lambda: (first / "b" / "grpc_token").is_file() and (first / "b" / "grpc_token").read_text(),
-                     120, what="b's token").strip()
+                     what="b's token").strip()
     with grpc.insecure_channel(grpc_address(flags)) as channel:
         stub = pb_grpc.StatusServiceStub(channel)
 
@@ -65,7 +65,7 @@ def continued(first, cluster) -> dict:
                 return None
             return s if s.config else None
 
-        served = dict(wait_for(status, 120, what="b's status").config)
+        served = dict(wait_for(status, what="b's status").config)
     text = output.wait(timeout=300)
     assert proc.returncode == 0, text
     c = launch(["--resume", "a", "--run-dir", "c", "--episodes", "16", "--address", cluster.address, *tiny()],

@@ -42,7 +42,7 @@ def run(cluster, tmp_path_factory):
                          "--checkpoint-every", "1000", "--run-dir", "run", *flags], cwd=cwd)
     channel = grpc.insecure_channel(address)
     stub = pb_grpc.StatusServiceStub(channel)
-    wait_for(lambda: _try(lambda: stub.GetStatus(pb.GetStatusRequest(), timeout=2).state == "running"), 120,
+    wait_for(lambda: _try(lambda: stub.GetStatus(pb.GetStatusRequest(), timeout=2).state == "running"),
              what="the run to start")
     token = (cwd / "run" / "grpc_token").read_text().strip()
     yield {"proc": proc, "cwd": cwd, "address": address, "stub": stub, "channel": channel, "token": token}
@@ -66,7 +66,7 @@ def auth(token):
 def test_status_moves_and_agrees_with_the_parameter_server(run):
     stub = run["stub"]
     first = stub.GetStatus(pb.GetStatusRequest())
-    later = wait_for(lambda: (s := stub.GetStatus(pb.GetStatusRequest())).episodes >= first.episodes + 5 and s, 120,
+    later = wait_for(lambda: (s := stub.GetStatus(pb.GetStatusRequest())).episodes >= first.episodes + 5 and s,
                      what="episodes to move")
     server = ray.get(ray.get_actor(f"aec-param-server-{later.run_id}").status.remote())
     assert later.run_id == server.run_id and later.server_incarnation == server.server_incarnation
@@ -122,7 +122,7 @@ def test_watchers_are_capped_keep_slots_for_token_holders_and_do_not_starve_unar
     finally:
         for stream in streams:
             stream.cancel()
-    wait_for(lambda: _try(lambda: next(run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)))), 30,
+    wait_for(lambda: _try(lambda: next(run["stub"].WatchStatus(pb.WatchStatusRequest(interval_s=0)))),
              what="a stream slot to be free again")
 
 
@@ -192,7 +192,7 @@ def test_request_checkpoint_gives_a_loadable_checkpoint(run):
 def test_history_has_the_curves(run):
     stub = run["stub"]
     wait_for(lambda: stub.GetStatus(pb.GetStatusRequest()).episodes >= 55 and
-             stub.GetStatus(pb.GetStatusRequest()).latest_test.available, 240, what="50 episodes and a test")
+             stub.GetStatus(pb.GetStatusRequest()).latest_test.available, what="50 episodes and a test")
     history = stub.GetHistory(pb.GetHistoryRequest())
     assert history.tests and all(t.available for t in history.tests)
     assert history.losses and "losses/ae_magno" in history.losses[0].values
@@ -237,7 +237,7 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
                                                           "loss", "test_error", "train_error", "throughput",
                                                           "weight_version")) and text
 
-    text = wait_for(scraped, 120, interval=2, what="application metrics on the node's endpoint")
+    text = wait_for(scraped, interval=2, what="application metrics on the node's endpoint")
     assert f'run="{run_id}"' in text and 'worker="0"' in text and 'loss="ae_parvo"' in text
     assert 'joint="vergence"' in text
     # The Grafana dashboard's every query names series a real run exports: a dropped push
@@ -254,7 +254,7 @@ def test_prometheus_endpoint_carries_the_application_metrics(run):
     queried = {name for p in dashboard["panels"] for t in p["targets"] for name in re.findall(r"ray_aec_\w+", t["expr"])}
     assert len(queried) >= 8 and len({p["title"] for p in dashboard["panels"]}) == len(dashboard["panels"])
     text = wait_for(lambda: (t := urllib.request.urlopen(request, timeout=10).read().decode())
-                    and all(f"{name}{{" in t for name in queried) and t, 90, interval=3,
+                    and all(f"{name}{{" in t for name in queried) and t, interval=3,
                     what="every series the dashboard queries")
     assert all(f"{name}{{" in text for name in queried)
 
@@ -264,7 +264,7 @@ def test_staleness_buckets_read_by_a_client_that_is_not_python(run):
     if node is None:
         pytest.skip("Node.js is not installed: the non-Python client cannot run (install node, e.g. apt-get install "
                     "nodejs, and run this module again)")
-    status = wait_for(lambda: (st := run["stub"].GetStatus(pb.GetStatusRequest())).staleness.buckets and st, 60,
+    status = wait_for(lambda: (st := run["stub"].GetStatus(pb.GetStatusRequest())).staleness.buckets and st,
                       what="applied gradients")
     out = subprocess.run([node, str(Path(__file__).resolve().parents[1] / "clients" / "staleness_buckets.js")],
                          input=status.SerializeToString(), capture_output=True, check=True)

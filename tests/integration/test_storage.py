@@ -101,7 +101,7 @@ def test_a_run_survives_the_loss_of_its_disk(tmp_path, s3_uri):
             storage.download("checkpoint.pt", tmp_path / "peek" / "checkpoint.pt")
             return checkpoint.load(tmp_path / "peek").version
 
-        wait_for(lambda: stored_version() >= 20, 300, interval=2, what="two checkpoints in the bucket")
+        wait_for(lambda: stored_version() >= 20, interval=2, what="two checkpoints in the bucket")
     finally:
         for pid in [proc.pid, *descendants(proc.pid)]:  # the node dies: the launcher, its Ray, every actor
             with contextlib.suppress(ProcessLookupError):
@@ -195,13 +195,13 @@ def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(t
     output = Output(proc)
     stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
     try:
-        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= 3 and (store / "metrics.jsonl").is_file(), 180,
+        wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= 3 and (store / "metrics.jsonl").is_file(),
                  what="a first copy")
         storage = RunStorage(str(store))
         with pytest.raises(StorageError, match="claimed meanwhile"):  # a fresh claim of a run's storage: refused
             storage.claim("someone-else")
         storage.claim("someone-else", expected=storage.owner())  # a continuation of the run takes it over
-        failed = wait_for(lambda: (st := grpc_status(stub)) and st.storage_error and st, 60, what="the sync to fail")
+        failed = wait_for(lambda: (st := grpc_status(stub)) and st.storage_error and st, what="the sync to fail")
         assert "holds run someone-else's copy, not this run's" in failed.storage_error
         (store / "metrics.jsonl").write_text("theirs\n")  # (after a refused sync: none of ours is under way)
         out = output.wait(timeout=180)  # it stops by itself

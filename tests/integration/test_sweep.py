@@ -58,7 +58,7 @@ def test_a_stopped_sweep_keeps_its_trials_episodes_and_continues_without_redoing
          "--max-concurrent", "1", "--batch-size", "50", "--no-tensorboard", *EMBEDDED],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        wait_for(lambda: (second / trial.GRPC_ADDRESS_FILE).is_file() or proc.poll() is not None, 240,
+        wait_for(lambda: (second / trial.GRPC_ADDRESS_FILE).is_file() or proc.poll() is not None,
                  what="the second trial's start")
         assert proc.poll() is None, proc.stdout.read()  # (the sweep did not end early)
         assert (first / TRIAL_FILE).is_file()  # one at a time: the first trial has finished
@@ -66,7 +66,7 @@ def test_a_stopped_sweep_keeps_its_trials_episodes_and_continues_without_redoing
         address = (second / trial.GRPC_ADDRESS_FILE).read_text().strip()
         with grpc.insecure_channel(address) as channel:
             stub = pb_grpc.StatusServiceStub(channel)
-            status = wait_for(lambda: (s := grpc_status(stub)) is not None and s.episodes >= 3 and s, 120,
+            status = wait_for(lambda: (s := grpc_status(stub)) is not None and s.episodes >= 3 and s,
                               what="the second trial's third episode")
         assert (status.config["seed"], status.config["reward"]) == ("2", "new"), status
         proc.send_signal(signal.SIGINT)

@@ -170,7 +170,7 @@ def test_a_checkpoint_is_never_ahead_of_the_log(local_ray, tmp_path):
             assert server.push(Push(worker=0, base=tag, gradient=np.full(N, 1e-4, np.float32), **EMPTY)).applied
         assert server.version == 8 and not (tmp_path / "run" / "checkpoint.pt").exists()
         release[3].set()  # the log can take steps 4..6: version 5's checkpoint follows step 5
-        wait_for(lambda: (tmp_path / "run" / "checkpoint.pt").exists(), 30, what="the checkpoint")
+        wait_for(lambda: (tmp_path / "run" / "checkpoint.pt").exists(), what="the checkpoint")
         ckpt = checkpoint.load(tmp_path / "run")
         assert ckpt.version == 5 and ckpt.counters["episodes"] == 5  # not the live 8
         logged = [r["step"] for r in read_jsonl(tmp_path / "run" / "metrics.jsonl")]

@@ -114,7 +114,7 @@ def test_a_killed_shard_restarts_the_server_from_its_checkpoint(local_ray, tmp_p
         ray.get(_push(actor, tag, rng.standard_normal(N).astype(np.float32) * 1e-3, 3))
     os.kill(before.shards[1]["pid"], signal.SIGKILL)
     # the next pushes meet the dead shard: the server ends and comes back (their retry says "restart")
-    wait_for(lambda: ray.get(_push(actor, tag, np.zeros(N, np.float32), 3)).reason == "restart", 120,
+    wait_for(lambda: ray.get(_push(actor, tag, np.zeros(N, np.float32), 3)).reason == "restart",
              what="the server to restart")
     after = ray.get(actor.status.remote())
     assert after.server_incarnation != before.server_incarnation and after.server_restarts == 1
