@@ -66,3 +66,23 @@ def cluster():
         yield c
     finally:
         c.stop()
+
+
+@pytest.fixture
+def status_stub():
+    """Connects a status client to a launch's gRPC address; its channel is closed when the
+    test ends (left open, it would outlive the test until garbage collection, reconnecting to
+    a server that has gone)."""
+    import grpc
+
+    from aec_dist.v1 import status_pb2_grpc as pb_grpc
+
+    channels = []
+
+    def connect(address: str):
+        channels.append(grpc.insecure_channel(address))
+        return pb_grpc.StatusServiceStub(channels[-1])
+
+    yield connect
+    for channel in channels:
+        channel.close()

@@ -7,12 +7,10 @@ import signal
 import time
 from pathlib import Path
 
-import grpc
 import pytest
 import yaml
 
 from aec_dist.flags import build_parser, config_from_args
-from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import (
     Cluster,
     free_port,
@@ -135,7 +133,7 @@ def test_ray_job_submit_runs_the_launch(cluster, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_nodes_then_one(cluster, tmp_path):
+def test_two_nodes_then_one(cluster, tmp_path, status_stub):
     """Workers spread over a head and a second node; the second node dies; training goes
     on (the lost worker is reported, then rescheduled on the head's free CPU)."""
     node2_dir = short_temp_dir("aec_node2_")
@@ -148,7 +146,7 @@ def test_two_nodes_then_one(cluster, tmp_path):
     flags = tiny()
     proc = start_launch(["--address", cluster.address, "--workers", "2", "--episodes", "0", "--eval-every", "0",
                          "--run-dir", "run", *flags], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
 
     try:
         s = wait_for(lambda: (st := grpc_status(stub)) and len(st.workers) == 2 and all(w.episodes >= 2 for w in st.workers)

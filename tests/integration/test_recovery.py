@@ -10,7 +10,6 @@ import shutil
 import signal
 
 import cv2
-import grpc
 import numpy as np
 import pytest
 from skimage import data
@@ -18,7 +17,6 @@ from skimage import data
 from aec_dist.learner import checkpoint
 from aec_dist.logs import read_jsonl
 from aec_dist.v1 import status_pb2 as pb
-from aec_dist.v1 import status_pb2_grpc as pb_grpc
 from tests.ray_helpers import descendants, grpc_address, grpc_status, launch, start_launch, tiny, wait_for
 
 pytestmark = pytest.mark.slow  # real kills and recoveries, a launch each: .ci/run's second step
@@ -44,7 +42,7 @@ def test_a_second_launch_into_a_run_directory_in_use_is_refused(tmp_path):
     assert first.returncode == 0, out
 
 
-def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
+def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path, status_stub):
     run_dir = tmp_path / "run"
     killed = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "40",
                            "--run-dir", "run", *tiny()], cwd=tmp_path)
@@ -65,7 +63,7 @@ def test_resume_after_the_launcher_is_killed_counts_every_step_once(tmp_path):
     # kill, running when it came), so the run tests at once, not at the next 40
     resumed = start_launch(["--workers", "2", "--episodes", "0", "--eval-every", "40", "--checkpoint-every", "1000",
                             "--run-dir", "run", "--resume", "run", *flags], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
     try:
         wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= target and st.latest_test.available,
                  what="the resumed run to train on and test")
@@ -146,7 +144,7 @@ def test_a_worker_that_fails_at_start_ends_the_run_with_a_clear_error_and_a_chec
     assert checkpoint.load(tmp_path / "run").version == 0
 
 
-def test_a_full_disk_while_checkpointing_keeps_the_last_checkpoint_and_says_so(tmp_path):
+def test_a_full_disk_while_checkpointing_keeps_the_last_checkpoint_and_says_so(tmp_path, status_stub):
     """The parameter server's files may not grow past 8 MB (RLIMIT_FSIZE: writes fail as on
     a full disk): the 13.5 MB checkpoint fails, the previous one stays loadable, the status
     says so, training goes on, and the launch ends with an error instead of a false claim."""
@@ -154,7 +152,7 @@ def test_a_full_disk_while_checkpointing_keeps_the_last_checkpoint_and_says_so(t
     flags = tiny()
     proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "10",
                          "--run-dir", "run", *flags], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
     try:
         before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 10 and st,
                           what="a first checkpoint")
@@ -200,7 +198,7 @@ def test_a_killed_evaluator_comes_back_and_evaluations_go_on(tmp_path):
 
 
 
-def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_path):
+def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_path, status_stub):
     """The log (not only the checkpoint) meets a full disk (RLIMIT_FSIZE just above its size):
     the status says so, the run stops by itself with an error, the log holds only whole
     records, and no checkpoint is ahead of it."""
@@ -208,7 +206,7 @@ def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_p
     flags = tiny()
     proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "5",
                          "--run-dir", "run", *flags], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
     try:
         before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st,
                           what="a first checkpoint")
@@ -233,7 +231,7 @@ def test_a_full_disk_for_the_log_stops_the_run_cleanly_with_no_torn_record(tmp_p
     assert ckpt.counters["episodes"] <= max(r["step"] for r in records)  # never ahead of the log
 
 
-def test_a_restarted_server_that_cannot_read_its_checkpoint_fails_loudly(tmp_path):
+def test_a_restarted_server_that_cannot_read_its_checkpoint_fails_loudly(tmp_path, status_stub):
     """Its own checkpoint unreadable (a bad disk, no memory to load it): the restarted server
     refuses to start over (at version 0, or from an older --resume source); the run ends
     with an error naming the checkpoint, and the file is left as it was for a look."""
@@ -241,7 +239,7 @@ def test_a_restarted_server_that_cannot_read_its_checkpoint_fails_loudly(tmp_pat
     flags = tiny()
     proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--checkpoint-every", "5",
                          "--run-dir", "run", *flags], cwd=tmp_path)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
     try:
         before = wait_for(lambda: (st := grpc_status(stub)) and st.last_checkpoint.version >= 5 and st,
                           what="a first checkpoint")

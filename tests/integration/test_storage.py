@@ -178,14 +178,12 @@ def test_a_storage_holding_another_run_is_refused_then_taken_only_by_that_runs_c
 
 
 @pytest.mark.slow
-def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(tmp_path):
+def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(tmp_path, status_stub):
     """Another run (another host) takes the storage over mid-run: this run's copies are then
     refused (its files are not overwritten), the status and the progress line say why, the
     run stops by itself (training on would only pile up refused copies) and the launch ends
     with an error: its last copy did not happen."""
-    import grpc
 
-    from aec_dist.v1 import status_pb2_grpc as pb_grpc
     from tests.ray_helpers import Output, grpc_address, grpc_status, start_launch, wait_for
 
     store = tmp_path / "store"
@@ -193,7 +191,7 @@ def test_storage_that_fails_mid_run_is_reported_and_the_run_ends_with_an_error(t
     proc = start_launch(["--workers", "1", "--episodes", "0", "--eval-every", "0", "--storage", str(store),
                          "--storage-sync-s", "1", "--run-dir", "run", *flags], cwd=tmp_path)
     output = Output(proc)
-    stub = pb_grpc.StatusServiceStub(grpc.insecure_channel(grpc_address(flags)))
+    stub = status_stub(grpc_address(flags))
     try:
         wait_for(lambda: (st := grpc_status(stub)) and st.episodes >= 3 and (store / "metrics.jsonl").is_file(),
                  what="a first copy")
