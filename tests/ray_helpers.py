@@ -239,11 +239,10 @@ only look like a limit."""
 
 def wait_for(predicate, what: str = "condition", interval: float = 0.5):
     """The predicate's first true value, within HANG_GUARD_S."""
-    timeout = HANG_GUARD_S
-    deadline = time.time() + timeout
+    deadline = time.time() + HANG_GUARD_S
     while time.time() < deadline:
         value = predicate()
         if value:
             return value
         time.sleep(interval)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+    raise TimeoutError(f"timed out after {HANG_GUARD_S:.0f} s waiting for {what}")
