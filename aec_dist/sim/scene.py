@@ -108,6 +108,7 @@ class Scene:
         self._dir = tempfile.mkdtemp(prefix="aec_textures_")
         self._loads = 0
         self._texture_key: object = None
+        self._loaded: dict[object, int] = {}  # key -> texture id in the current client
         self._build()
 
     def _build(self) -> None:
@@ -130,20 +131,27 @@ class Scene:
             normals=[[0, -1, 0]] * 4, physicsClientId=c)
         self.screen = pybullet.createMultiBody(baseVisualShapeIndex=shape, physicsClientId=c)
         self._texture_key = None
+        self._loaded = {}
 
     def set_texture(self, texture: np.ndarray, key: object = None) -> None:
-        """Show an RGB uint8 texture; a repeated key reuses the texture already shown."""
+        """Show an RGB uint8 texture. A key names the texture: one this client has loaded
+        already is shown again without a load (the test's stimuli come back often; within
+        RECONNECT_EVERY_TEXTURES loads, so the memory bound is the same)."""
         if key is not None and key == self._texture_key:
             return
-        if self._loads and self._loads % RECONNECT_EVERY_TEXTURES == 0:
-            self._build()
-        # loadTexture caches by file name, so every texture gets a new one. BMP loads ~3x
-        # faster than PNG.
-        path = os.path.join(self._dir, f"t{self._loads}.bmp")
-        cv2.imwrite(path, texture[:, :, ::-1])
-        tex = pybullet.loadTexture(path, physicsClientId=self.client)
-        os.remove(path)
-        self._loads += 1
+        tex = self._loaded.get(key) if key is not None else None
+        if tex is None:
+            if self._loads and self._loads % RECONNECT_EVERY_TEXTURES == 0:
+                self._build()
+            # loadTexture caches by file name, so every texture gets a new one. BMP loads ~3x
+            # faster than PNG.
+            path = os.path.join(self._dir, f"t{self._loads}.bmp")
+            cv2.imwrite(path, texture[:, :, ::-1])
+            tex = pybullet.loadTexture(path, physicsClientId=self.client)
+            os.remove(path)
+            self._loads += 1
+            if key is not None:
+                self._loaded[key] = tex
         pybullet.changeVisualShape(self.screen, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1],
                                    physicsClientId=self.client)
         self._texture_key = key

@@ -30,3 +30,34 @@ def test_texture_loads_do_not_accumulate_memory():
     finally:
         scene.close()
 
+
+
+def test_a_named_texture_shown_again_is_not_loaded_again_and_looks_the_same():
+    """The test's stimuli come back often (20 in turn): a key the client holds is reused,
+    and after the reconnect the same key is loaded afresh, drawing the same pixels."""
+    scene = Scene(50.0)
+    rng = np.random.default_rng(1)
+    textures = [rng.integers(0, 256, (256, 256, 3), dtype=np.uint8) for _ in range(3)]
+    head = HeadState(vergence=fixation_vergence_px(2.0))
+    try:
+        scene.set_screen(0.0, 0.0)
+        first = []
+        for k, texture in enumerate(textures):
+            scene.set_texture(texture, key=("test", k))
+            first.append(scene.render(head, 2.0))
+        loads = scene._loads
+        for k in (0, 2, 1, 0):
+            scene.set_texture(textures[k], key=("test", k))
+            assert all(np.array_equal(a, b) for a, b in zip(scene.render(head, 2.0), first[k])), k
+        assert scene._loads == loads  # shown again, not loaded again
+        scene.set_texture(textures[0])  # an unnamed texture is always loaded
+        assert scene._loads == loads + 1
+        while scene._loads < RECONNECT_EVERY_TEXTURES:
+            scene.set_texture(textures[0])
+        scene.set_texture(textures[0])  # this load reconnects first: the client's textures are gone
+        scene.set_texture(textures[1], key=("test", 1))
+        assert scene._loads == RECONNECT_EVERY_TEXTURES + 2  # so the named one is loaded afresh
+        scene.set_screen(0.0, 0.0)  # (a new client's screen is where it was built, as after any reconnect)
+        assert all(np.array_equal(a, b) for a, b in zip(scene.render(head, 2.0), first[1]))
+    finally:
+        scene.close()
