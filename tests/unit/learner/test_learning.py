@@ -17,10 +17,11 @@ N_STIMULI = 5
 
 @pytest.fixture(scope="module")
 def trained(env):
-    """Autoencoders trained for 200 updates on 120 real renders whose errors are mostly small
-    (as a calibrated head's would be): N(0, 1.5) on one joint at a time. (Measured margins at
-    200: losses at 0.18 / 0.14 of their start, the V's ends 1.17-1.35x its bottom, every step
-    of it >= 0.5 % of the bottom; at 250 updates and 240 renders ~25 % more time for 1.2-1.4x.)"""
+    """Autoencoders trained for 150 updates of 24 at rate 1e-3 on 120 real renders whose
+    errors are mostly small (as a calibrated head's would be): N(0, 1.5) on one joint at a
+    time. (Measured margins: losses at 0.16 / 0.12 of their start, the V's ends 1.22-1.45x
+    its bottom, every step of it >= 0.8 % of the bottom; 200 updates of 48 at 5e-4, on 2.7x
+    the samples, gave 0.18 / 0.14, 1.17-1.35x and 0.55 %; 80 of 48 at 1e-3 left a 0.1 % step.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     magno = []
@@ -32,10 +33,10 @@ def trained(env):
     magno = np.stack(magno)
     net, weights = init_weights(0)
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
-    adam, flat, curve = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4), weights.flat.copy(), []
-    zeros = np.zeros((48, 3))
-    for _ in range(200):
-        batch = {"magno": magno[rng.integers(0, len(magno), 48)], "actions": zeros.astype(np.int64),
+    adam, flat, curve = Adam(net.sizes, net.n_ae_params, 1e-3, 1e-3), weights.flat.copy(), []
+    zeros = np.zeros((24, 3))
+    for _ in range(150):
+        batch = {"magno": magno[rng.integers(0, len(magno), 24)], "actions": zeros.astype(np.int64),
                  "rewards": zeros.astype(np.float32)}
         grad, metrics = compute_gradients(net, batch)
         adam.step(flat, grad)
