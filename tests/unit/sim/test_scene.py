@@ -31,7 +31,6 @@ def test_texture_loads_do_not_accumulate_memory():
         scene.close()
 
 
-
 def test_a_named_texture_shown_again_is_not_loaded_again_and_looks_the_same():
     """The test's stimuli come back often (20 in turn): a key the client holds is reused,
     and after the reconnect the same key is loaded afresh, drawing the same pixels."""
