@@ -139,7 +139,7 @@ class Scene:
         RECONNECT_EVERY_TEXTURES loads, so the memory bound is the same)."""
         if key is not None and key == self._texture_key:
             return
-        tex = self._loaded.get(key) if key is not None else None
+        tex = self._loaded.get(key)  # None for an unnamed texture: never stored
         if tex is None:
             if self._loads and self._loads % RECONNECT_EVERY_TEXTURES == 0:
                 self._build()
