@@ -29,7 +29,8 @@ CONFIDENCE = 0.90
 EVAL_FRAME_CACHE = 30_000
 """Retina frames a periodic evaluator's simulator keeps between evaluations (~360 MB, 12 KiB
 each; see BinocularHeadEnv's frame_cache): a periodic test renders up to 20 x 48 x 11 =
-10 560, and the raw weights' test beside the averaged ones repeats most of them."""
+10 560, and the raw weights' test beside the averaged ones repeats most of them; the report's
+protocol (aec_dist.report.protocol) keeps them across its sets and test."""
 
 Progress = Callable[[int, int], None] | None
 

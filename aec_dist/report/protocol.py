@@ -32,32 +32,34 @@ def run_protocol(config: Config, weights: np.ndarray, n_stimuli: int, test_stimu
     """All of SPEC §9 for these weights, and the controlled-error set of random weights:
     the test on test_stimuli stimuli (default: the large test's, config.eval_large_stimuli;
     or `test`, the same weights' test made already: a run's final large test), the
-    controlled-error and behaviour sets on n_stimuli."""
-    env = BinocularHeadEnv(config)
+    controlled-error and behaviour sets on n_stimuli. One simulator with a frame cache plays
+    them all, the sets first: the random weights see the controlled set's frames again, and
+    the test's first 10 iterations on the sets' stimuli are mostly the behaviour set's."""
+    env = BinocularHeadEnv(config, frame_cache=evaluation.EVAL_FRAME_CACHE)
     agent = Agent.from_weights(weights, config.network)
     d = config.eval_distance
     try:
-        if test is None:
-            test = _test(env, agent, config, test_stimuli)
         print("controlled-error set", flush=True)
         controlled = evaluation.controlled_error_set(env, agent, n_stimuli=n_stimuli, distance=d,
                                                      progress=Progress("controlled errors"))
-        print("behaviour set", flush=True)
-        behaviour = evaluation.behaviour_set(env, agent, n_stimuli=n_stimuli, distance=d,
-                                             progress=Progress("behaviour"))
-        behaviour["pan_tilt_range_deg"] = config.pan_tilt_range_deg  # for the figure's caption
         print("random-weight baseline", flush=True)
         random_net, _ = init_weights(config.seed + 1_000, config.network)
         random = evaluation.controlled_error_set(env, Agent(random_net), n_stimuli=n_stimuli, distance=d,
                                                  progress=Progress("random weights"))
+        print("behaviour set", flush=True)
+        behaviour = evaluation.behaviour_set(env, agent, n_stimuli=n_stimuli, distance=d,
+                                             progress=Progress("behaviour"))
+        behaviour["pan_tilt_range_deg"] = config.pan_tilt_range_deg  # for the figure's caption
+        if test is None:
+            test = _test(env, agent, config, test_stimuli)
     finally:
         env.close()
     return {"test_error": test, "controlled": controlled, "behaviour": behaviour, "random_controlled": random}
 
 
 def run_test(config: Config, weights: np.ndarray, test_stimuli: int | None = None) -> dict:
-    """The test alone (run_protocol's first part): a checkpoint's numbers, on other images too."""
-    env = BinocularHeadEnv(config)
+    """The test alone (run_protocol's last part): a checkpoint's numbers, on other images too."""
+    env = BinocularHeadEnv(config, frame_cache=evaluation.EVAL_FRAME_CACHE)
     try:
         return _test(env, Agent.from_weights(weights, config.network), config, test_stimuli)
     finally:
