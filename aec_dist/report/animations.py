@@ -109,5 +109,8 @@ def save_gif(fig, path: Path, artists: list, update, frames: int = ANIMATION_ITE
         update(i)
         for a in artists:
             fig.draw_artist(a)
-        pictures.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
+        # A fast octree palette per frame: PIL's default (median cut) took 0.92 s of a GIF's 21
+        # frames against 0.20 (2-core EPYC), on plots and 32x32 views that need few colours.
+        picture = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+        pictures.append(picture.quantize(256, method=Image.Quantize.FASTOCTREE))
     pictures[0].save(path, save_all=True, append_images=pictures[1:], duration=1000 // fps, loop=0)
