@@ -124,10 +124,8 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli
     --ema-decay; n_stimuli 0: none; the test's numbers from the trial's final large test,
     not made again), the protocol's sets as the figures draw them, and the test on other
     stimulus sets (generalisation) if given; on the nominal head, as aec_dist.evaluate."""
-    from aec_dist.learner import checkpoint, evaluation
-    from aec_dist.learner.agent import Agent
-    from aec_dist.report.protocol import claims, run_protocol, summaries
-    from aec_dist.sim.env import BinocularHeadEnv
+    from aec_dist.learner import checkpoint
+    from aec_dist.report.protocol import claims, run_protocol, run_test, summaries
 
     ckpt = checkpoint.load(cfg.run_dir)
     weights, kind = ckpt.tested_weights()
@@ -139,12 +137,7 @@ def protocol(cfg: Config, n_stimuli: int, cross_stimuli: str, cross_test_stimuli
         out["claims"], out["sets"] = claims(results), summaries(results)
     tests = []
     for other in cross_sets(cross_stimuli):
-        env = BinocularHeadEnv(config.replace(stimuli="" if other == BUILTIN else other))
-        try:
-            test = evaluation.test_error(env, Agent.from_weights(weights, cfg.network), n_stimuli=cross_test_stimuli,
-                                         distance=cfg.eval_distance)
-        finally:
-            env.close()
+        test = run_test(config.replace(stimuli="" if other == BUILTIN else other), weights, cross_test_stimuli)
         tests.append({"stimuli": "built-in" if other in (BUILTIN, "") else other, **slim_test(test)})
     if tests:  # (cross_test: the first, as the records before several sets were possible have it)
         out.update(cross_test=tests[0], cross_tests=tests)

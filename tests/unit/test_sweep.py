@@ -37,3 +37,18 @@ def test_cross_stimuli_names_several_sets_each_checked_and_absolute(tmp_path, mo
     code = sweep.main(["--sweep-dir", "s", "--cross-stimuli", "builtin,procedural,nowhere", "--episodes", "1"])
     assert code == 2 and "--cross-stimuli: stimulus folder 'nowhere' does not exist" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_a_trials_cross_test_on_its_own_set_is_its_own_test(tiny_run):
+    """The trial's test on another stimulus set (here the built-in one the tiny run was tested
+    on, 1 stimulus) is aec_dist.evaluate's test: the run's final test of the same weights."""
+    import json
+
+    from aec_dist.learner import checkpoint
+
+    ckpt = checkpoint.load(tiny_run.dir)
+    out = trial.protocol(ckpt.config.replace(run_dir=str(tiny_run.dir)), 0, "builtin", 1)
+    (cross,) = out["cross_tests"]
+    assert cross.pop("stimuli") == "built-in" and out["cross_test"] is cross and "claims" not in out
+    own = {k: v for k, v in tiny_run.last_test.items() if k not in ("weights", "large", "episode", "version", "raw")}
+    assert json.loads(json.dumps(cross)) == json.loads(json.dumps(trial.slim_test(own)))
