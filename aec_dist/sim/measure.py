@@ -21,16 +21,23 @@ def measure_shift(a: np.ndarray, b: np.ndarray, max_shift: int = 6, border: int 
 
     Integer search by sum of squared differences, then Gauss-Newton (Lucas-Kanade) on a
     cubic-spline shifted `a`, both on the interior (the border keeps shifted-in pixels
-    out of the comparison).
+    out of the comparison). An integer shift of the interior is a slice of `a` (the spline
+    interpolates: it is `a` itself at whole pixels), 100x cheaper than a spline shift.
     """
+    if border <= max_shift:
+        raise ValueError(f"border ({border}) must exceed max_shift ({max_shift})")
     a, b = gray(a), gray(b)
     inner = (slice(border, -border), slice(border, -border))
+    rows, cols = a.shape
 
     def moved(s) -> np.ndarray:
         return ndimage.shift(a, s, order=3, mode="nearest")
 
+    def moved_inner(s) -> np.ndarray:  # moved(s)[inner] for a whole-pixel s: a(x - s) on the interior
+        return a[border - s[0]:rows - border - s[0], border - s[1]:cols - border - s[1]]
+
     grid = itertools.product(range(-max_shift, max_shift + 1), repeat=2)
-    shift = np.array(min(grid, key=lambda s: np.mean((moved(s)[inner] - b[inner]) ** 2)), dtype=float)
+    shift = np.array(min(grid, key=lambda s: np.mean((moved_inner(s) - b[inner]) ** 2)), dtype=float)
     for _ in range(30):
         m = moved(shift)
         g = np.stack([np.gradient(m, axis=0)[inner].ravel(), np.gradient(m, axis=1)[inner].ravel()], axis=1)
