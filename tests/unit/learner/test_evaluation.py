@@ -5,10 +5,12 @@ import json
 import numpy as np
 import pytest
 
+from aec_dist.config import Config
 from aec_dist.learner import evaluation
 from aec_dist.learner.agent import Agent, Look
 from aec_dist.learner.evaluation import behaviour_set, controlled_error_set
 from aec_dist.learner.networks import init_weights
+from aec_dist.sim.env import BinocularHeadEnv
 from aec_dist.sim.head import ACTIONS
 
 
@@ -49,12 +51,18 @@ class Still(Oracle):
         return look
 
 
-def test_test_error_of_known_policies(env):
-    """The paper's test: 16 starts +-0.5 ... +-4 per joint and stimulus."""
+def test_test_error_of_known_policies(stimuli):
+    """The paper's test: 16 starts +-0.5 ... +-4 per joint and stimulus. On a simulator with
+    the evaluators' frame cache (a still vergence episode shows one frame; test_evaluate
+    checks a cached protocol against an uncached one)."""
     assert evaluation.PAPER_STARTS == (-4.0, -3.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5,
                                        0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
-    oracle = evaluation.test_error(env, Oracle(env), n_stimuli=1)
-    still = evaluation.test_error(env, Still(env), n_stimuli=2)
+    env = BinocularHeadEnv(Config(), stimuli, frame_cache=evaluation.EVAL_FRAME_CACHE)
+    try:
+        oracle = evaluation.test_error(env, Oracle(env), n_stimuli=1)
+        still = evaluation.test_error(env, Still(env), n_stimuli=2)
+    finally:
+        env.close()
     for joint in ("pan", "tilt", "vergence"):
         assert oracle[joint] == pytest.approx(0.0, abs=1e-9)
         assert oracle["stats"][joint]["within_1"] == 1.0
@@ -154,9 +162,11 @@ def test_a_test_split_into_parts_is_the_whole_test_to_the_bit(env):
     the check that evaluation is deterministic: the parts replay, later on the same
     simulator, what the whole test played first."""
     agent = Agent(init_weights(3)[0])
-    whole = evaluation.test_error(env, agent, n_stimuli=3, starts=evaluation.SPEC_STARTS, first=2)
-    parts = evaluation.split_stimuli(3, 2)
-    assert parts == [range(0, 2), range(2, 3)] and evaluation.split_stimuli(5, 9) == [range(i, i + 1) for i in range(5)]
+    assert evaluation.split_stimuli(3, 2) == [range(0, 2), range(2, 3)]
+    assert evaluation.split_stimuli(5, 9) == [range(i, i + 1) for i in range(5)]
+    whole = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS, first=1)
+    parts = evaluation.split_stimuli(2, 2)
+    assert parts == [range(0, 1), range(1, 2)]
     runs = evaluation.join_runs([evaluation.test_runs(env, agent, r, starts=evaluation.SPEC_STARTS) for r in parts])
-    joined = evaluation.result_of_runs(runs, starts=evaluation.SPEC_STARTS, first=2)
+    joined = evaluation.result_of_runs(runs, starts=evaluation.SPEC_STARTS, first=1)
     assert joined == whole

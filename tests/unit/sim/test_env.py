@@ -42,8 +42,9 @@ def test_episode_is_ten_iterations_and_magno_carries_the_previous_frame(env):
 def test_reset_distributions(env):
     cfg = env.config
     distances, speeds, directions, verg_errors = [], [], [], []
-    for seed in range(150):  # each a new texture: 150 are enough to see the ranges and the quarters
-        _, info = env.reset(seed=seed)
+    env.reset(seed=0)
+    for _ in range(150):  # one seeded sequence (a texture per 4 episodes): enough to see the ranges and the quarters
+        _, info = env.reset()
         s = env.head.state
         assert (s.pan, s.tilt, s.pan_speed, s.tilt_speed) == (0, 0, 0, 0)
         vx, vy = info["screen_speed"]
@@ -59,7 +60,7 @@ def test_reset_distributions(env):
     distances, speeds, directions = map(np.array, (distances, speeds, directions))
     assert distances.min() >= 0.5 and distances.max() <= 5.0
     assert speeds.min() >= 0 and speeds.max() <= 4.0
-    # Uniform: each quarter of the range gets roughly a quarter of the 150 draws (37.5; these seeds: 28-50).
+    # Uniform: each quarter of the range gets roughly a quarter of the 150 draws (37.5; these draws: 28-45).
     for values, lo, hi in [(distances, 0.5, 5.0), (speeds, 0.0, 4.0), (directions, 0, 2 * math.pi)]:
         counts = np.histogram(values, bins=4, range=(lo, hi))[0]
         assert counts.min() > 22, counts
