@@ -23,15 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from aec_dist.learner import checkpoint
-from aec_dist.learner.networks import make_network
-from aec_dist.report.animations import animate
-from aec_dist.report.curves import training_curves
-from aec_dist.report.figures import draw
-from aec_dist.report.index import write_index
-from aec_dist.report.protocol import claims, policy_probabilities, run_protocol, run_test
 from aec_dist.sim.head import JOINTS
-from aec_dist.sim.stimuli import StimulusError, StimulusSet
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +44,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="the test alone (test_error.json, no sets, figures or GIFs): a checkpoint's numbers, "
                              "on other images with --stimuli")
     args = parser.parse_args(argv)
+    # After parsing: --help and a bad flag answer at once, without torch and matplotlib (~2 s).
+    from aec_dist.learner import checkpoint
+    from aec_dist.learner.networks import make_network
+    from aec_dist.report.animations import animate
+    from aec_dist.report.curves import training_curves
+    from aec_dist.report.figures import draw
+    from aec_dist.report.index import write_index
+    from aec_dist.report.protocol import claims, policy_probabilities, run_protocol, run_test
+    from aec_dist.sim.stimuli import StimulusError, StimulusSet
+
     try:
         ckpt = checkpoint.load(args.source)
         checkpoint.check_layout(ckpt.layout, make_network(ckpt.config.network).layout, args.source)
