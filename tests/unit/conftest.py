@@ -1,3 +1,4 @@
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,14 @@ TINY = dict(batch_size=20, buffer_size=100, eval_stimuli=1, eval_large_stimuli=1
 class TinyRun:
     dir: Path
     last_test: dict  # what Trainer.run returned: the final (large) test
+
+    def own_test(self, weights: str = "averaged") -> dict:
+        """The run's own final test of its averaged or raw weights (on the 1 stimulus of its
+        large test), as test_error returned it and JSON holds it: a report's or a trial's test
+        of the checkpoint's weights must be it."""
+        test = self.last_test["raw"] if weights == "raw" else {
+            k: v for k, v in self.last_test.items() if k not in ("weights", "large", "episode", "version", "raw")}
+        return json.loads(json.dumps(test))
 
 
 @pytest.fixture(scope="session")

@@ -45,16 +45,6 @@ def test_every_figure_is_a_sensible_png(report):
     assert "averaged weights" in index  # the tested weights by default, and the report says so
 
 
-def run_s_test(tiny_run, weights: str) -> dict:
-    """The run's own final test of its averaged or raw weights (on the 1 stimulus of its large
-    test), as test_error returned it: the report's test of the checkpoint's weights must be it."""
-    test = tiny_run.last_test
-    if weights == "raw":
-        return json.loads(json.dumps(test["raw"]))
-    return json.loads(json.dumps({k: v for k, v in test.items() if k not in ("weights", "large", "episode",
-                                                                            "version", "raw")}))
-
-
 def test_json_equals_the_protocol_functions(run_dir, report, tiny_run):
     from aec_dist.learner import checkpoint
 
@@ -67,7 +57,7 @@ def test_json_equals_the_protocol_functions(run_dir, report, tiny_run):
             json.loads(json.dumps(evaluation.controlled_error_set(env, agent, n_stimuli=1)))
     finally:
         env.close()
-    assert json.loads((report / "test_error.json").read_text()) == run_s_test(tiny_run, "averaged")
+    assert json.loads((report / "test_error.json").read_text()) == tiny_run.own_test("averaged")
     policy = json.loads((report / "policy.json").read_text())
     assert np.allclose(np.array(policy["vergence"]).sum(axis=0), 1.0)  # a distribution per error
     curves = json.loads((report / "training_curves.json").read_text())
@@ -96,7 +86,7 @@ def test_weights_raw_tests_the_raw_weights_not_the_averaged_ones(run_dir, tiny_r
     assert "raw weights): the test on 1 stimuli from" in printed and "the sets" not in printed
     assert [p.name for p in out.iterdir()] == ["test_error.json"]  # --test-only: the test alone
     raw = json.loads((out / "test_error.json").read_text())
-    assert raw == run_s_test(tiny_run, "raw") and raw["final"] != run_s_test(tiny_run, "averaged")["final"]
+    assert raw == tiny_run.own_test("raw") and raw["final"] != tiny_run.own_test("averaged")["final"]
 
 
 def test_bad_inputs_are_clear_errors(run_dir, tmp_path, capsys):

@@ -50,5 +50,4 @@ def test_a_trials_cross_test_on_its_own_set_is_its_own_test(tiny_run):
     out = trial.protocol(ckpt.config.replace(run_dir=str(tiny_run.dir)), 0, "builtin", 1)
     (cross,) = out["cross_tests"]
     assert cross.pop("stimuli") == "built-in" and out["cross_test"] is cross and "claims" not in out
-    own = {k: v for k, v in tiny_run.last_test.items() if k not in ("weights", "large", "episode", "version", "raw")}
-    assert json.loads(json.dumps(cross)) == json.loads(json.dumps(trial.slim_test(own)))
+    assert json.loads(json.dumps(cross)) == json.loads(json.dumps(trial.slim_test(tiny_run.own_test())))
