@@ -10,7 +10,9 @@ error (epsilon-greedy, means over 50-episode blocks) and every periodic test (wi
 interval), the final large test, the cross tests, the claims (report/protocol.claims, on the
 protocol's 20 stimuli and the final large test) and the protocol's sets as the figures draw
 them. From every OUT/*-s*.json: OUT/summary.json (per reward, mean and sd over seeds; the
-claims with their 90 % intervals over seeds; each target met or not), OUT/table.md and the
+claims with their 90 % intervals over seeds, Student's t; each target met or not; the untrained
+heads of experiments.random_heads as reward "random"), OUT/table.md (rewards and targets),
+OUT/claims.md (each claim and every test, new against old, with intervals) and the
 figures OUT/training.png (per reward and joint, training and test error against episodes,
 mean +- sd over seeds), OUT/behaviour.png (mean |error| per iteration from each start,
 pooled over seeds; per seed in behaviour-seeds.png) and OUT/vshape.png (reconstruction
@@ -34,8 +36,9 @@ from aec_dist.sim.head import JOINTS
 from experiments.common import RESULTS
 
 OUT = RESULTS / "figure"
-Z90 = 1.645
-"""The normal quantile of a two-sided 90 % interval of a mean over seeds (mean +- Z90 sd / sqrt(n))."""
+T90 = {1: 6.314, 2: 2.920, 3: 2.353, 4: 2.132, 5: 2.015, 6: 1.943, 7: 1.895, 8: 1.860, 9: 1.833}
+"""Student's t quantile (0.95) by degrees of freedom: a two-sided 90 % interval of a mean over
+n seeds is mean +- T90[n - 1] sd / sqrt(n) (the normal's 1.645 beyond; 5 seeds: 2.132)."""
 
 
 def trial_record(run_dir: Path) -> dict:
@@ -50,9 +53,14 @@ def trial_record(run_dir: Path) -> dict:
             "cross_tests": result.get("cross_tests", []), "claims": result.get("claims"), "sets": result.get("sets")}
 
 
+def is_trial_file(path: Path) -> bool:
+    """A trained trial's file (<reward>-s<seed>.json), not a random head's (experiments.random_heads)."""
+    return path.name.split("-s")[0] in ("new", "old")
+
+
 def interval(values: list[float]) -> dict:
     v = np.asarray(values, float)
-    half = Z90 * v.std(ddof=1) / math.sqrt(len(v)) if len(v) > 1 else float("nan")
+    half = T90.get(len(v) - 1, 1.645) * v.std(ddof=1) / math.sqrt(len(v)) if len(v) > 1 else float("nan")
     return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "lo": float(v.mean() - half),
             "hi": float(v.mean() + half), "n": len(v)}
 
@@ -97,8 +105,23 @@ def summarise(trials: list[dict]) -> dict:
                 r.setdefault("cross", {}).setdefault(name, {j: [] for j in JOINTS})
                 for j in JOINTS:
                     r["cross"][name][j].append(c[j])
+                r.setdefault("cross_n_stimuli", {})[name] = c["n_stimuli"]
         out[reward] = r
     out["targets"] = targets(out, by_reward(trials))
+    return out
+
+
+def summarise_random(heads: list[dict]) -> dict:
+    """The untrained heads' (experiments.random_heads) large and cross tests, mean and sd over seeds."""
+    heads = sorted(heads, key=lambda h: h["seed"])
+    out = {"seeds": [h["seed"] for h in heads],
+           "final_large": {j: interval([h["final_test"][j] for h in heads]) for j in JOINTS},
+           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS}, "cross": {}}
+    for h in heads:
+        for c in h["cross_tests"]:
+            for j in JOINTS:
+                out["cross"].setdefault(c["stimuli"], {k: [] for k in JOINTS})[j].append(c[j])
+            out.setdefault("cross_n_stimuli", {})[c["stimuli"]] = c["n_stimuli"]
     return out
 
 
@@ -158,14 +181,52 @@ def targets(summary: dict, groups: dict[str, list[dict]]) -> list[dict]:
 
 def table(summary: dict) -> str:
     f = lambda d: " / ".join(f"{d[j]['mean']:.2f} ± {d[j]['sd']:.2f}" for j in JOINTS)  # noqa: E731
-    rows = ["| reward | seeds | large test at the end, mean ± sd over seeds |", "|---|---|---|"]
-    for reward in ("new", "old"):
-        if reward in summary:
-            rows.append(f"| {reward} | {', '.join(map(str, summary[reward]['seeds']))} | {f(summary[reward]['final_large'])} |")
+    rewards = [r for r in ("new", "old", "random") if r in summary]
+    sets = list(summary[rewards[0]].get("cross", {})) if rewards else []
+    n = summary[rewards[0]].get("cross_n_stimuli", {}) if rewards else {}
+    names = [f"{Path(s).name} ({n.get(s, '?')} stimuli)" for s in sets]
+    rows = ["| reward | seeds | large test at the end (random: episode 0) | " + " | ".join(names) + " |",
+            "|---|---|---|" + "---|" * len(sets)]
+    for reward in rewards:
+        r = summary[reward]
+        cross = [f({j: interval(r["cross"][s][j]) for j in JOINTS}) if s in r.get("cross", {}) else "" for s in sets]
+        rows.append(f"| {reward} | {', '.join(map(str, r['seeds']))} | {f(r['final_large'])} | " + " | ".join(cross) + " |")
+    rows.append("")
+    rows.append("Pan / tilt / vergence, mean ± sd over seeds (random: each seed's initial weights).")
     rows += ["", "| target (reward new) | met | numbers |", "|---|---|---|"]
     for t in summary["targets"]:
         target = t["target"].replace("|", "\\|")
         rows.append(f"| {target} | {'yes' if t['met'] else 'no'} | `{json.dumps(t['numbers'], default=_round)}` |")
+    return "\n".join(rows) + "\n"
+
+
+def claims_table(summary: dict) -> str:
+    """The paper's claims per reward and joint, each a mean over seeds with its 90 % interval,
+    and the test error at every test (new against old): what docs/results.md quotes."""
+    ci = lambda d: f"{d['mean']:.2f} [{d['lo']:.2f}, {d['hi']:.2f}]"  # noqa: E731
+    rewards = [r for r in ("new", "old") if r in summary]
+    rows = ["| claim: mean over seeds [90 % interval] | reward | " + " | ".join(JOINTS) + " |", "|---|---|---|---|---|"]
+    claims = [("large test at the end", lambda r, j: ci(r["final_large"][j])),
+              ("worst seed at the end", lambda r, j: f"{max(r['final_large_per_seed'][j]):.2f}"),
+              ("V-ratio at \\|e\\| = 4, trained / random weights", lambda r, j: ci(interval(r["v_ratio_per_seed"][j]))),
+              ("mean \\|error\\| after 1 iteration, 16 starts x test stimuli",
+               lambda r, j: ci(r["claims"][j]["test_mean_abs_after_1"])),
+              ("mean \\|error\\| after 2 iterations", lambda r, j: ci(r["claims"][j]["test_mean_abs_after_2"])),
+              ("from +-4, share within 1 after 2 iterations",
+               lambda r, j: ci(r["claims"][j]["test_from_4_within_1_after_2"]))]
+    for name, cell in claims:
+        for reward in rewards:
+            if "claims" in summary[reward]:
+                rows.append(f"| {name} | {reward} | " + " | ".join(cell(summary[reward], j) for j in JOINTS) + " |")
+    if "random" in summary:
+        rows.append("| large test, episode 0 | random | " + " | ".join(ci(summary["random"]["final_large"][j])
+                                                                       for j in JOINTS) + " |")
+    rows += ["", "| test at episode | " + " | ".join(f"{reward} {j}" for j in JOINTS for reward in rewards) + " |",
+             "|---|" + "---|" * (len(JOINTS) * len(rewards))]
+    points = [p for p in summary[rewards[0]]["test_points"] if all(p in summary[r]["test_points"] for r in rewards)]
+    for p in points:
+        cells = [ci(summary[r]["test"][j][summary[r]["test_points"].index(p)]) for j in JOINTS for r in rewards]
+        rows.append(f"| {p} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
 
@@ -268,13 +329,17 @@ def main() -> None:
                 continue  # written when it finished
             path.write_text(json.dumps(t, indent=1, default=_round) + "\n")
             print("wrote", path)
-    trials = [json.loads(p.read_text()) for p in sorted(args.out.glob("*-s*.json"))]
+    trials = [json.loads(p.read_text()) for p in sorted(args.out.glob("*-s*.json")) if is_trial_file(p)]
     if not trials:
         return
     summary = summarise(trials)
+    heads = [json.loads(p.read_text()) for p in sorted(args.out.glob("random-s*.json"))]
+    if heads:
+        summary["random"] = summarise_random(heads)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     text = table(summary)
     (args.out / "table.md").write_text(text)
+    (args.out / "claims.md").write_text(claims_table(summary))
     figures(summary, trials, args.out)
     print(text)
 
