@@ -263,6 +263,11 @@ def figures(summary: dict, trials: list[dict], out: Path) -> None:
             sd = np.array([v["sd"] for v in s["test"][j]])
             axes[1, col].plot(px, m, "o-", color=line.get_color(), label=reward)
             axes[1, col].fill_between(px, m - sd, m + sd, color=line.get_color(), alpha=0.15)
+    if "random" in summary:  # each seed's initial weights: the test at episode 0 of either reward
+        for col, j in enumerate(JOINTS):
+            r = summary["random"]["final_large"][j]
+            axes[1, col].errorbar([0], [r["mean"]], [[min(r["sd"], 0.9 * r["mean"])], [r["sd"]]], fmt="s",
+                                  color="grey", label="episode 0 (random weights)")
     for col, j in enumerate(JOINTS):
         for row, what in enumerate(("training error (epsilon-greedy, episode end)", "test error (16 starts x 20 stimuli)")):
             ax = axes[row, col]
@@ -271,6 +276,7 @@ def figures(summary: dict, trials: list[dict], out: Path) -> None:
             ax.set_title(f"{j}: {what}", fontsize=9)
         axes[1, col].set_xlabel("episodes")
     axes[0, 0].legend(fontsize=8)
+    axes[1, 0].legend(fontsize=8)
     axes[0, 0].set_ylabel("mean ± sd over seeds")
     fig.savefig(out / "training.png", dpi=90)
     plt.close(fig)
