@@ -9,10 +9,12 @@ states of its random streams.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from aec_dist.config import Config
@@ -82,10 +84,15 @@ class Trainer:
         periodic_too (a large test), result["periodic"] is the periodic test from its runs."""
         cfg = self.config
         n = cfg.eval_large_stimuli if large else cfg.eval_stimuli
-        agents = ([("averaged", Agent.from_weights(self.average.avg, cfg.network))] if self.average is not None else []) + (
-            [("raw", self.agent)] if self.average is None or cfg.eval_raw else [])
-        tested = {kind: test_error(self.eval_env, agent, n_stimuli=n, distance=cfg.eval_distance, progress=progress,
-                                   first=cfg.eval_stimuli if periodic_too else 0) for kind, agent in agents}
+        weights = ([("averaged", self.average.avg)] if self.average is not None else []) + (
+            [("raw", self.flat)] if self.average is None or cfg.eval_raw else [])
+        tested: dict[str, dict] = {}
+        for kind, flat in weights:
+            # equal weights (the averaged and raw ones before the first update) play the same runs
+            twin = next((k for k, f in weights if k in tested and np.array_equal(f, flat)), None)
+            tested[kind] = copy.deepcopy(tested[twin]) if twin else test_error(
+                self.eval_env, self.agent if kind == "raw" else Agent.from_weights(flat, cfg.network), n_stimuli=n,
+                distance=cfg.eval_distance, progress=progress, first=cfg.eval_stimuli if periodic_too else 0)
         tested, periodic = split_first(tested, episode=self.episodes, version=self.version)
         self.last_test = labelled(tested, large=large, episode=self.episodes, version=self.version)
         if periodic is not None:

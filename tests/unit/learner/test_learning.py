@@ -5,14 +5,24 @@ import numpy as np
 import pytest
 import torch
 
+from aec_dist.config import Config
 from aec_dist.learner.agent import Agent, reward
 from aec_dist.learner.evaluation import controlled_error_set
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.optimiser import Adam
 from aec_dist.learner.update import compute_gradients
+from aec_dist.sim.env import BinocularHeadEnv
 
 ERRORS = (-6.0, -3.0, -1.0, 0.0, 1.0, 3.0, 6.0)
 N_STIMULI = 5
+
+
+@pytest.fixture(scope="module")
+def env(stimuli):
+    """Frames cached: the trained weights' controlled set sees the random weights' frames again."""
+    e = BinocularHeadEnv(Config(), stimuli, frame_cache=1_000)
+    yield e
+    e.close()
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +34,15 @@ def trained(env):
     the samples, gave 0.18 / 0.14, 1.17-1.35x and 0.55 %; 80 of 48 at 1e-3 left a 0.1 % step.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    magno = []
+    draws = []
     for _ in range(120):
         joint = ["pan", "tilt", "vergence"][int(rng.integers(3))]
-        env.reset(options={"stimulus": int(rng.integers(20)),
-                           f"{joint}_error": float(np.clip(rng.normal(0, 1.5), -6, 6))})
-        magno.append(env.magno().copy())
+        draws.append((int(rng.integers(20)), joint, float(np.clip(rng.normal(0, 1.5), -6, 6))))
+    magno: list = [None] * len(draws)
+    for i in sorted(range(len(draws)), key=lambda i: draws[i][0]):  # each texture loaded once (62 loads: 4.4 -> 2.4 s)
+        stimulus, joint, error = draws[i]
+        env.reset(options={"stimulus": stimulus, f"{joint}_error": error})
+        magno[i] = env.magno().copy()
     magno = np.stack(magno)
     net, weights = init_weights(0)
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
