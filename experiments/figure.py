@@ -185,12 +185,12 @@ def table(summary: dict) -> str:
     sets = list(summary[rewards[0]].get("cross", {})) if rewards else []
     n = summary[rewards[0]].get("cross_n_stimuli", {}) if rewards else {}
     names = [f"{Path(s).name} ({n.get(s, '?')} stimuli)" for s in sets]
-    rows = ["| reward | seeds | large test at the end (random: episode 0) | " + " | ".join(names) + " |",
-            "|---|---|---|" + "---|" * len(sets)]
+    rows = [["reward", "seeds", "large test at the end (random: episode 0)", *names], ["---"] * (3 + len(sets))]
     for reward in rewards:
         r = summary[reward]
         cross = [f({j: interval(r["cross"][s][j]) for j in JOINTS}) if s in r.get("cross", {}) else "" for s in sets]
-        rows.append(f"| {reward} | {', '.join(map(str, r['seeds']))} | {f(r['final_large'])} | " + " | ".join(cross) + " |")
+        rows.append([reward, ", ".join(map(str, r["seeds"])), f(r["final_large"]), *cross])
+    rows = ["| " + " | ".join(cells) + " |" for cells in rows]
     rows.append("")
     rows.append("Pan / tilt / vergence, mean ± sd over seeds (random: each seed's initial weights).")
     rows += ["", "| target (reward new) | met | numbers |", "|---|---|---|"]

@@ -1,5 +1,8 @@
 """The benchmarks' own arithmetic (their timings are not tests)."""
 
+import math
+from pathlib import Path
+
 import pytest
 
 from aec_dist.config import Config
@@ -185,8 +188,8 @@ def test_an_arm_trained_on_other_stimuli_shows_its_test_on_the_built_in_set_besi
 
 def test_the_figure_pools_seeds_and_checks_the_targets(tmp_path):
     """experiments.figure on made-up trials: the means over seeds, the claims' intervals and
-    each target's verdict, and the figures drawn."""
-    from experiments.figure import figures, summarise, table
+    each target's verdict, the untrained heads' row, and the figures drawn."""
+    from experiments.figure import claims_table, figures, is_trial_file, summarise, summarise_random, table
 
     def trial(reward, seed, level):
         tests = [1000 * k + 1 for k in range(1, 11)]
@@ -195,7 +198,8 @@ def test_the_figure_pools_seeds_and_checks_the_targets(tmp_path):
             curves[f"train_{j}"] = [level * 2] * 200
             curves[f"test_{j}"] = [level * (1 + 1 / k) for k in range(1, 11)]
         claims = {j: {"v_shape_trained": 1.6 + 0.1 * seed, "v_shape_random": 1.0, "mean_abs_after_1": 0.9,
-                      "mean_abs_after_2": level, "test_mean_abs_after_1": 0.8, "test_mean_abs_after_2": level}
+                      "mean_abs_after_2": level, "test_mean_abs_after_1": 0.8, "test_mean_abs_after_2": level,
+                      "test_from_4_within_1_after_2": 0.5}
                   for j in ("pan", "tilt", "vergence")}
         behaviour = {"starts": [-4.0, 0.0, 4.0], "iterations": 2, "n_stimuli": 1,
                      **{j: {"mean": [[4, 2, 1], [0, 0, 0], [4, 2, 1]], "sd": [[0] * 3] * 3} for j in ("pan", "tilt", "vergence")}}
@@ -215,6 +219,19 @@ def test_the_figure_pools_seeds_and_checks_the_targets(tmp_path):
     assert verdicts["reward old's mean above new's at every test"] and verdicts["the 90 % intervals apart from 2 000 on"]
     assert verdicts["the V-ratio against random weights >= 1.3 on every joint in every seed"]
     assert verdicts["the seeds' mean below 1 at every test from 4 000 on"]  # 0.4 x 1.25 at 4 000: below
-    assert "| new | 1, 2 |" in table(summary)
+    # a 90 % interval over 2 seeds is Student's (t = 6.314 at 1 degree of freedom), not the normal's
+    pan = summary["new"]["final_large"]["pan"]
+    assert pan["hi"] - pan["mean"] == pytest.approx(6.314 * 0.01 / math.sqrt(2) / math.sqrt(2))
+    heads = [{"seed": s, "final_test": {j: 5.0 + s for j in ("pan", "tilt", "vergence")},
+              "cross_tests": [{"stimuli": "/x/mcgill", "n_stimuli": 20, **{j: 6.0 for j in ("pan", "tilt", "vergence")}}]}
+             for s in (1, 2)]
+    summary["random"] = summarise_random(heads)
+    assert summary["random"]["final_large"]["tilt"]["mean"] == pytest.approx(6.5)
+    assert "| new | 1, 2 |" in table(summary) and "| random | 1, 2 | 6.50 ± 0.71 / 6.50 ± 0.71 / 6.50 ± 0.71 |" in table(summary)
+    claims = claims_table(summary)
+    assert "| V-ratio at \\|e\\| = 4, trained / random weights | new | 1.75 [" in claims
+    assert "| from +-4, share within 1 after 2 iterations | old | 0.50 [0.50, 0.50] |" in claims
+    assert "| 10000 | 0.44 [" in claims and "| large test, episode 0 | random | 6.50 [" in claims
+    assert is_trial_file(Path("new-s1.json")) and not is_trial_file(Path("random-s1.json"))
     figures(summary, trials, tmp_path)
     assert {p.name for p in tmp_path.iterdir()} == {"training.png", "behaviour.png", "behaviour-seeds.png", "vshape.png"}
