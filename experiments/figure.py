@@ -116,7 +116,8 @@ def summarise_random(heads: list[dict]) -> dict:
     heads = sorted(heads, key=lambda h: h["seed"])
     out = {"seeds": [h["seed"] for h in heads],
            "final_large": {j: interval([h["final_test"][j] for h in heads]) for j in JOINTS},
-           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS}, "cross": {}}
+           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS}, "cross": {},
+           "n_stimuli": heads[0]["final_test"]["n_stimuli"]}
     for h in heads:
         for c in h["cross_tests"]:
             for j in JOINTS:
@@ -192,7 +193,9 @@ def table(summary: dict) -> str:
         rows.append([reward, ", ".join(map(str, r["seeds"])), f(r["final_large"]), *cross])
     rows = ["| " + " | ".join(cells) + " |" for cells in rows]
     rows.append("")
-    rows.append("Pan / tilt / vergence, mean ± sd over seeds (random: each seed's initial weights).")
+    rows.append("Pan / tilt / vergence, mean ± sd over seeds" + (
+        f" (random: each seed's initial weights, on {summary['random']['n_stimuli']} stimuli)." if "random" in summary
+        else "."))
     rows += ["", "| target (reward new) | met | numbers |", "|---|---|---|"]
     for t in summary["targets"]:
         target = t["target"].replace("|", "\\|")

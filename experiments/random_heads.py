@@ -5,9 +5,10 @@
 For every seed with a trial file in OUT (OUT/<reward>-s<seed>.json, experiments.figure),
 OUT/random-s<seed>.json: the test of init_weights(seed), the weights every trial of that seed
 starts from (the reward does not change them), on the trial's stimuli and on each of its
-cross-test sets, --test-stimuli each (the built-in set once), with the machine and the commit. Seeds run in parallel
-processes (each test is deterministic, so the split changes no number). A file is written once,
-as the trials' are; then run experiments.figure again for the table's random row.
+cross-test sets, --test-stimuli each (the built-in set once), with the machine and the commit.
+Seeds run in parallel processes (each test is deterministic, so the split changes no number).
+A file is written once, as the trials' are; then run experiments.figure again for the table's
+random row. 5 seeds x 2 sets x 20 stimuli: 9 min on 2 processes (2-core Zen 3 EPYC).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--processes", type=int, default=2, help="seeds tested at once (one per core)")
     parser.add_argument("--test-stimuli", type=int, default=20,
-                        help="stimuli per test (a random head's error is large: 20 give it to a few %%)")
+                        help="stimuli per test (default: the periodic test's 20)")
     args = parser.parse_args()
     trials = {}
     for p in sorted(args.out.glob("*-s*.json")):

@@ -222,7 +222,7 @@ def test_the_figure_pools_seeds_and_checks_the_targets(tmp_path):
     # a 90 % interval over 2 seeds is Student's (t = 6.314 at 1 degree of freedom), not the normal's
     pan = summary["new"]["final_large"]["pan"]
     assert pan["hi"] - pan["mean"] == pytest.approx(6.314 * 0.01 / math.sqrt(2) / math.sqrt(2))
-    heads = [{"seed": s, "final_test": {j: 5.0 + s for j in ("pan", "tilt", "vergence")},
+    heads = [{"seed": s, "final_test": {"n_stimuli": 20, **{j: 5.0 + s for j in ("pan", "tilt", "vergence")}},
               "cross_tests": [{"stimuli": "/x/mcgill", "n_stimuli": 20, **{j: 6.0 for j in ("pan", "tilt", "vergence")}}]}
              for s in (1, 2)]
     summary["random"] = summarise_random(heads)
