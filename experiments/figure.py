@@ -99,13 +99,7 @@ def summarise(trials: list[dict]) -> dict:
             r["claims"] = {j: {k: interval([t["claims"][j][k] for t in ts]) for k in keys} for j in JOINTS}
             r["v_ratio_per_seed"] = {j: [t["claims"][j]["v_shape_trained"] / t["claims"][j]["v_shape_random"]
                                          for t in ts] for j in JOINTS}
-        for t in ts:
-            cross = {c["stimuli"]: c for c in t["cross_tests"]}
-            for name, c in cross.items():
-                r.setdefault("cross", {}).setdefault(name, {j: [] for j in JOINTS})
-                for j in JOINTS:
-                    r["cross"][name][j].append(c[j])
-                r.setdefault("cross_n_stimuli", {})[name] = c["n_stimuli"]
+        r.update(cross_tests(ts))
         out[reward] = r
     out["targets"] = targets(out, by_reward(trials))
     return out
@@ -116,14 +110,21 @@ def summarise_random(heads: list[dict]) -> dict:
     heads = sorted(heads, key=lambda h: h["seed"])
     out = {"seeds": [h["seed"] for h in heads],
            "final_large": {j: interval([h["final_test"][j] for h in heads]) for j in JOINTS},
-           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS}, "cross": {},
-           "n_stimuli": heads[0]["final_test"]["n_stimuli"]}
-    for h in heads:
-        for c in h["cross_tests"]:
-            for j in JOINTS:
-                out["cross"].setdefault(c["stimuli"], {k: [] for k in JOINTS})[j].append(c[j])
-            out.setdefault("cross_n_stimuli", {})[c["stimuli"]] = c["n_stimuli"]
+           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS},
+           "n_stimuli": heads[0]["final_test"]["n_stimuli"], **cross_tests(heads)}
     return out
+
+
+def cross_tests(records: list[dict]) -> dict:
+    """Each cross-test set's errors per joint over the records (seeds), and its stimuli count."""
+    cross: dict = {}
+    n: dict = {}
+    for rec in records:
+        for c in rec["cross_tests"]:
+            for j in JOINTS:
+                cross.setdefault(c["stimuli"], {k: [] for k in JOINTS})[j].append(c[j])
+            n[c["stimuli"]] = c["n_stimuli"]
+    return {"cross": cross, "cross_n_stimuli": n} if cross else {}
 
 
 def targets(summary: dict, groups: dict[str, list[dict]]) -> list[dict]:
