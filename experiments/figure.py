@@ -108,11 +108,10 @@ def summarise(trials: list[dict]) -> dict:
 def summarise_random(heads: list[dict]) -> dict:
     """The untrained heads' (experiments.random_heads) large and cross tests, mean and sd over seeds."""
     heads = sorted(heads, key=lambda h: h["seed"])
-    out = {"seeds": [h["seed"] for h in heads],
-           "final_large": {j: interval([h["final_test"][j] for h in heads]) for j in JOINTS},
-           "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS},
-           "n_stimuli": heads[0]["final_test"]["n_stimuli"], **cross_tests(heads)}
-    return out
+    return {"seeds": [h["seed"] for h in heads],
+            "final_large": {j: interval([h["final_test"][j] for h in heads]) for j in JOINTS},
+            "final_large_per_seed": {j: [h["final_test"][j] for h in heads] for j in JOINTS},
+            "n_stimuli": heads[0]["final_test"]["n_stimuli"], **cross_tests(heads)}
 
 
 def cross_tests(records: list[dict]) -> dict:

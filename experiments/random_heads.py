@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -29,20 +28,18 @@ def random_head(trial: dict, n_stimuli: int) -> dict:
     from aec_dist.hardware import machine
     from aec_dist.learner.networks import init_weights
     from aec_dist.report.protocol import run_test
+    from aec_dist.run.record import commit
     from aec_dist.run.trial import slim_test
 
     config = Config.from_dict(trial["config"]).replace(tensorboard=False)
     flat = init_weights(config.seed, config.network)[1].flat
-    tests: dict[str, dict] = {}  # by --stimuli value: the built-in set is "" (a cross test's "built-in")
-    for stimuli in [config.stimuli] + ["" if c["stimuli"] == "built-in" else c["stimuli"] for c in trial["cross_tests"]]:
-        if stimuli not in tests:
-            tests[stimuli] = slim_test(run_test(config.replace(stimuli=stimuli), flat, n_stimuli))
-    cross = [{"stimuli": c["stimuli"], **tests["" if c["stimuli"] == "built-in" else c["stimuli"]]}
-             for c in trial["cross_tests"]]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    flags = {c["stimuli"]: "" if c["stimuli"] == "built-in" else c["stimuli"] for c in trial["cross_tests"]}
+    tests = {stimuli: slim_test(run_test(config.replace(stimuli=stimuli), flat, n_stimuli))
+             for stimuli in dict.fromkeys([config.stimuli, *flags.values()])}  # each --stimuli value once
     return {"reward": "random", "seed": config.seed, "weights": "init_weights(seed), version 0",
-            "final_test": tests[config.stimuli], "cross_tests": cross, "machine": machine(),
-            "commit": commit or "unknown"}
+            "final_test": tests[config.stimuli],
+            "cross_tests": [{"stimuli": name, **tests[flag]} for name, flag in flags.items()],
+            "machine": machine(), "commit": commit()}
 
 
 def main() -> None:
