@@ -121,8 +121,19 @@ def test_sets_are_json_and_shaped(env):
     json.dumps(beh)
 
 
-def test_a_large_tests_first_stimuli_are_the_periodic_test(env):
+@pytest.fixture(scope="module")
+def cached_env(stimuli):
+    """The evaluators' simulator, frame cache included: a test's frames seen again are not
+    rendered again (a hit is the frame of the same state: test_evaluate checks a cached
+    protocol against an uncached one), so replaying a test costs its looks alone."""
+    e = BinocularHeadEnv(Config(), stimuli, frame_cache=evaluation.EVAL_FRAME_CACHE)
+    yield e
+    e.close()
+
+
+def test_a_large_tests_first_stimuli_are_the_periodic_test(cached_env):
     """The final periodic test is read off the large one's runs: it must be the test itself."""
+    env = cached_env
     agent = Agent(init_weights(3)[0])
     large = evaluation.test_error(env, agent, n_stimuli=2, first=1, starts=evaluation.SPEC_STARTS)
     periodic = evaluation.test_error(env, agent, n_stimuli=1, starts=evaluation.SPEC_STARTS)
@@ -146,10 +157,11 @@ def sequential_test_error(env, agent, n_stimuli):
     return {j: float(np.mean(v)) for j, v in final.items()}
 
 
-def test_lockstep_evaluation_equals_one_episode_at_a_time(env):
+def test_lockstep_evaluation_equals_one_episode_at_a_time(cached_env):
     """Same weights, same test error to 1e-6, with the evaluation's batched looks (and its
-    last iteration moved without a render). On 4 of the starts: the same code for any."""
-    agent = Agent(init_weights(1)[0])
+    last iteration moved without a render). On 4 of the starts: the same code for any. The
+    one-at-a-time episodes reuse the lockstep's frames only where they reach the same states."""
+    env, agent = cached_env, Agent(init_weights(1)[0])
     batched = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS)
     sequential = sequential_test_error(env, agent, n_stimuli=2)
     for joint, value in sequential.items():
