@@ -27,11 +27,12 @@ def env(stimuli):
 
 @pytest.fixture(scope="module")
 def trained(env):
-    """Autoencoders trained for 150 updates of 24 at rate 1e-3 on 120 real renders whose
+    """Autoencoders trained for 75 updates of 24 at rate 3e-3 on 120 real renders whose
     errors are mostly small (as a calibrated head's would be): N(0, 1.5) on one joint at a
-    time. (Measured margins: losses at 0.16 / 0.12 of their start, the V's ends 1.22-1.45x
-    its bottom, every step of it >= 0.8 % of the bottom; 200 updates of 48 at 5e-4, on 2.7x
-    the samples, gave 0.18 / 0.14, 1.17-1.35x and 0.55 %; 80 of 48 at 1e-3 left a 0.1 % step.)"""
+    time. (Measured margins: losses at 0.19 / 0.17 of their start, the V's ends 1.26-1.43x
+    its bottom, every step of it >= 0.95 % of the bottom, the rewards' signs 29 of 30; the
+    same with bf16 gradients. 150 updates at 1e-3 gave 0.16 / 0.12, 1.22-1.45x and 0.80 %,
+    in twice the time; 80 of 48 at 1e-3 left a 0.1 % step.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     draws = []
@@ -46,9 +47,9 @@ def trained(env):
     magno = np.stack(magno)
     net, weights = init_weights(0)
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
-    adam, flat, curve = Adam(net.sizes, net.n_ae_params, 1e-3, 1e-3), weights.flat.copy(), []
+    adam, flat, curve = Adam(net.sizes, net.n_ae_params, 3e-3, 3e-3), weights.flat.copy(), []
     zeros = np.zeros((24, 3))
-    for _ in range(150):
+    for _ in range(75):
         batch = {"magno": magno[rng.integers(0, len(magno), 24)], "actions": zeros.astype(np.int64),
                  "rewards": zeros.astype(np.float32)}
         grad, metrics = compute_gradients(net, batch)
