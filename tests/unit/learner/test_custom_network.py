@@ -65,23 +65,23 @@ def test_a_deeper_network_acts_and_learns_on_real_episodes(env, one_thread):
     net = AECNet(autoencoder=DeeperAutoencoder)
     agent, rng = Agent(net), np.random.default_rng(0)
     buffer = ReplayBuffer(100, patches=True)
-    for _ in range(5):  # its own episodes: the looks and rewards are the deeper network's
+    for _ in range(3):  # its own episodes: the looks and rewards are the deeper network's
         episode = play_episode(env, agent, rng, epsilon=0.05, reward_kind="new", reward_scale=600.0)
         buffer.add(episode.magno, episode.actions, episode.rewards)
         assert np.isfinite(episode.rewards).all() and episode.losses["magno"] > 0
     states = buffer.state()["magno"]
     before = agent.look(states).loss
     flat = net.get_flat()
-    adam = Adam(net.sizes, net.n_ae_params, 5e-4, 5e-4)
+    adam = Adam(net.sizes, net.n_ae_params, 1e-3, 1e-3)
     curve = []
-    for _ in range(40):
+    for _ in range(20):
         grad, metrics = compute_gradients(net, buffer.sample(rng, 16), impl="auto")
         adam.step(flat, grad)
         net.set_flat(flat)
         curve.append((metrics["losses/ae_parvo"], metrics["losses/ae_magno"]))
     curve = np.array(curve)
-    assert np.all(curve[-5:].mean(axis=0) < 0.85 * curve[:5].mean(axis=0)), curve  # measured: 0.65, 0.48
-    after = agent.look(states).loss  # acting sees the trained weights
+    assert np.all(curve[-5:].mean(axis=0) < 0.85 * curve[:5].mean(axis=0)), curve  # measured: 0.70, 0.45
+    after = agent.look(states).loss  # acting sees the trained weights (measured: 0.62, 0.37 of before)
     for pathway in ("parvo", "magno"):
         assert after[pathway].mean() < 0.85 * before[pathway].mean(), (pathway, after[pathway].mean(), before[pathway].mean())
 

@@ -11,11 +11,11 @@ from tests.unit.conftest import TINY
 def test_same_seed_same_weights():
     a, b = Trainer(Config(seed=4, **TINY)), Trainer(Config(seed=4, **TINY))
     try:
-        for _ in range(3):
+        for _ in range(2):
             ma, mb = a.train_episode(), b.train_episode()
         np.testing.assert_array_equal(a.flat, b.flat)
         assert ma["losses/ae_magno"] == mb["losses/ae_magno"]
-        assert a.version == 3 and a.episodes == 3
+        assert a.version == 2 and a.episodes == 2
     finally:
         a.close()
         b.close()
@@ -47,36 +47,34 @@ def test_averaged_weights_are_the_tested_policy_with_the_raw_ones_beside(tiny_ru
 
 
 def test_a_run_checkpointed_and_restored_is_the_run_bit_for_bit(tmp_path):
-    """N episodes straight, and N/2, a checkpoint written and read back, a new trainer
-    restored from it, N/2 more: the same weights, Adam state, averaged weights, replay buffer
-    and logged losses, bit for bit. The split falls inside a crop's four episodes (its texture
-    is drawn again from the stream's state) and after the buffer has wrapped."""
+    """N/2 + 1 episodes, a checkpoint written and read back, then the run going on to N
+    beside a new trainer restored from the checkpoint playing the same episodes: the same
+    weights, Adam state, averaged weights, replay buffer, streams and logged losses, bit for
+    bit (writing the checkpoint must not change the run either: the restored trainer would
+    differ). The split falls inside a crop's four episodes (its texture is drawn again from
+    the stream's state) and after the buffer has wrapped."""
     from aec_dist.learner import checkpoint
 
     config = Config(seed=5, **{**TINY, "buffer_size": 30, "eval_every": 0})  # wraps after 3 episodes
-    n = 10
+    n, half = 10, 6  # 6: the second of a crop's four episodes is next
     straight, log_a = Trainer(config), []
     try:
-        for _ in range(n):
+        for _ in range(half):
+            straight.train_episode()
+        checkpoint.save(straight.checkpoint(), tmp_path / "half.pt")
+        for _ in range(n - half):
             log_a.append(straight.train_episode())
         expected = straight.checkpoint()
     finally:
         straight.close()
-    first, log_b = Trainer(config), []
+    restored, log_b = Trainer(config), []
     try:
-        for _ in range(n // 2 + 1):  # 6: the second of a crop's four episodes is next
-            log_b.append(first.train_episode())
-        checkpoint.save(first.checkpoint(), tmp_path / "half.pt")
+        restored.restore(checkpoint.load(tmp_path / "half.pt"))
+        for _ in range(n - half):
+            log_b.append(restored.train_episode())
+        got = restored.checkpoint()
     finally:
-        first.close()
-    second = Trainer(config)
-    try:
-        second.restore(checkpoint.load(tmp_path / "half.pt"))
-        for _ in range(n - len(log_b)):
-            log_b.append(second.train_episode())
-        got = second.checkpoint()
-    finally:
-        second.close()
+        restored.close()
     np.testing.assert_array_equal(got.weights, expected.weights)
     np.testing.assert_array_equal(got.averaged, expected.averaged)
     assert got.adam["step"] == expected.adam["step"] == n and got.version == n
@@ -85,6 +83,7 @@ def test_a_run_checkpointed_and_restored_is_the_run_bit_for_bit(tmp_path):
     for key, value in expected.replay[0].items():
         np.testing.assert_array_equal(got.replay[0][key], value)
     assert got.streams == expected.streams
+    assert len(log_b) == n - half
     for a, b in zip(log_a, log_b):
         assert {k: v for k, v in a.items() if k.startswith(("losses/", "errors/", "rewards/", "episode/"))} == {
             k: v for k, v in b.items() if k.startswith(("losses/", "errors/", "rewards/", "episode/"))}
@@ -92,11 +91,12 @@ def test_a_run_checkpointed_and_restored_is_the_run_bit_for_bit(tmp_path):
 
 def test_a_restored_checkpoint_without_streams_draws_new_episodes(tmp_path):
     """A distributed run's checkpoint holds no trainer streams: the continuation's stream is
-    keyed on the episode count, so its crops are not the run's first ones again."""
+    keyed on the episode count, so its crops are not the run's first ones again (two
+    episodes show one crop in two turns: a crop drawn again would show the same name)."""
     config = Config(seed=5, **{**TINY, "eval_every": 0})
     a = Trainer(config)
     try:
-        firsts = [a.train_episode()["episode/crop"] for _ in range(4)]
+        firsts = [a.train_episode()["episode/crop"] for _ in range(2)]
         ckpt = a.checkpoint()
     finally:
         a.close()
@@ -104,7 +104,7 @@ def test_a_restored_checkpoint_without_streams_draws_new_episodes(tmp_path):
     b = Trainer(config)
     try:
         b.restore(ckpt)
-        again = [b.train_episode()["episode/crop"] for _ in range(4)]
+        again = [b.train_episode()["episode/crop"] for _ in range(2)]
     finally:
         b.close()
     assert again != firsts

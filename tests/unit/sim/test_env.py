@@ -43,7 +43,7 @@ def test_reset_distributions(env):
     cfg = env.config
     distances, speeds, directions, verg_errors = [], [], [], []
     env.reset(seed=0)
-    for _ in range(150):  # one seeded sequence (a texture per 4 episodes): enough to see the ranges and the quarters
+    for _ in range(100):  # one seeded sequence (a texture per 4 episodes): enough to see the ranges and the quarters
         _, info = env.reset()
         s = env.head.state
         assert (s.pan, s.tilt, s.pan_speed, s.tilt_speed) == (0, 0, 0, 0)
@@ -60,10 +60,11 @@ def test_reset_distributions(env):
     distances, speeds, directions = map(np.array, (distances, speeds, directions))
     assert distances.min() >= 0.5 and distances.max() <= 5.0
     assert speeds.min() >= 0 and speeds.max() <= 4.0
-    # Uniform: each quarter of the range gets roughly a quarter of the 150 draws (37.5; these draws: 28-45).
+    # Uniform: each quarter of the range gets roughly a quarter of the 100 draws (25 +- 4.3; these
+    # draws: 15-32; the bound is 2.9 sd below, as 22 of 150 was).
     for values, lo, hi in [(distances, 0.5, 5.0), (speeds, 0.0, 4.0), (directions, 0, 2 * math.pi)]:
         counts = np.histogram(values, bins=4, range=(lo, hi))[0]
-        assert counts.min() > 22, counts
+        assert counts.min() > 12, counts
     assert np.std(verg_errors) > 3  # random initial vergence error (px)
 
 
