@@ -60,7 +60,8 @@ def test_test_error_of_known_policies(stimuli):
     env = BinocularHeadEnv(Config(), stimuli, frame_cache=evaluation.EVAL_FRAME_CACHE)
     try:
         oracle = evaluation.test_error(env, Oracle(env), n_stimuli=1)
-        still = evaluation.test_error(env, Still(env), n_stimuli=2)
+        # a still head's errors stay at their starts: 2 iterations give the statistics that 10 would
+        still = evaluation.test_error(env, Still(env), n_stimuli=2, iterations=2)
     finally:
         env.close()
     for joint in ("pan", "tilt", "vergence"):

@@ -27,12 +27,12 @@ def env(stimuli):
 
 @pytest.fixture(scope="module")
 def trained(env):
-    """Autoencoders trained for 75 updates of 24 at rate 3e-3 on 120 real renders whose
+    """Autoencoders trained for 75 updates of 16 at rate 3e-3 on 120 real renders whose
     errors are mostly small (as a calibrated head's would be): N(0, 1.5) on one joint at a
-    time. (Measured margins: losses at 0.19 / 0.17 of their start, the V's ends 1.26-1.43x
-    its bottom, every step of it >= 0.95 % of the bottom, the rewards' signs 29 of 30; the
-    same with bf16 gradients. 150 updates at 1e-3 gave 0.16 / 0.12, 1.22-1.45x and 0.80 %,
-    in twice the time; 80 of 48 at 1e-3 left a 0.1 % step.)"""
+    time. (Measured margins: losses at 0.19 / 0.17 of their start, the V's ends 1.26-1.42x
+    its bottom, every step of it >= 0.91 % of the bottom, the rewards' signs 29 of 30; 75 of
+    24 gave the same, with bf16 gradients too. 150 of 24 at 1e-3 gave 0.16 / 0.12, 1.22-1.45x
+    and 0.80 %, in three times the time; 80 of 48 at 1e-3 left a 0.1 % step.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     draws = []
@@ -48,9 +48,9 @@ def trained(env):
     net, weights = init_weights(0)
     random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
     adam, flat, curve = Adam(net.sizes, net.n_ae_params, 3e-3, 3e-3), weights.flat.copy(), []
-    zeros = np.zeros((24, 3))
+    zeros = np.zeros((16, 3))
     for _ in range(75):
-        batch = {"magno": magno[rng.integers(0, len(magno), 24)], "actions": zeros.astype(np.int64),
+        batch = {"magno": magno[rng.integers(0, len(magno), 16)], "actions": zeros.astype(np.int64),
                  "rewards": zeros.astype(np.float32)}
         grad, metrics = compute_gradients(net, batch)
         adam.step(flat, grad)
@@ -59,7 +59,7 @@ def trained(env):
     return net, np.array(curve), random_set
 
 
-def test_reconstruction_loss_falls_within_a_few_hundred_updates(trained):
+def test_reconstruction_loss_falls_within_a_hundred_updates(trained):
     _, curve, _ = trained
     start, end = curve[:10].mean(axis=0), curve[-10:].mean(axis=0)
     assert np.all(end < 0.3 * start), (start, end)
