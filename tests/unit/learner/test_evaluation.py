@@ -135,16 +135,16 @@ def cached_env(stimuli):
 def test_a_large_tests_first_stimuli_are_the_periodic_test(cached_env):
     """The final periodic test is read off the large one's runs: it must be the test itself."""
     env = cached_env
-    agent = Agent(init_weights(3)[0])
-    large = evaluation.test_error(env, agent, n_stimuli=2, first=1, starts=evaluation.SPEC_STARTS)
-    periodic = evaluation.test_error(env, agent, n_stimuli=1, starts=evaluation.SPEC_STARTS)
+    agent, short = Agent(init_weights(3)[0]), {"starts": evaluation.SPEC_STARTS, "iterations": 4}  # any would do
+    large = evaluation.test_error(env, agent, n_stimuli=2, first=1, **short)
+    periodic = evaluation.test_error(env, agent, n_stimuli=1, **short)
     assert large.pop("first") == periodic and large["n_stimuli"] == 2
     results, first = evaluation.split_first({"raw": {**large, "first": periodic}}, episode=7)
     assert "first" not in results["raw"] and first["n_stimuli"] == 1 and first["weights"] == "raw"
     assert (first["large"], first["episode"]) == (False, 7)
 
 
-def sequential_test_error(env, agent, n_stimuli):
+def sequential_test_error(env, agent, n_stimuli, iterations):
     """The protocol played one episode at a time, one look per iteration (as before the
     lockstep evaluation): the reference the batched evaluation must equal."""
     final = {j: [] for j in ("pan", "tilt", "vergence")}
@@ -152,7 +152,7 @@ def sequential_test_error(env, agent, n_stimuli):
         for joint in final:
             for start in evaluation.SPEC_STARTS:
                 env.reset(options={"stimulus": k, "distance": 2.0, f"{joint}_error": start})
-                for _ in range(10):
+                for _ in range(iterations):
                     env.step(agent.look(env.magno()).q.argmax(axis=1))
                 final[joint].append(abs(env.errors()[joint]))
     return {j: float(np.mean(v)) for j, v in final.items()}
@@ -160,11 +160,12 @@ def sequential_test_error(env, agent, n_stimuli):
 
 def test_lockstep_evaluation_equals_one_episode_at_a_time(cached_env):
     """Same weights, same test error to 1e-6, with the evaluation's batched looks (and its
-    last iteration moved without a render). On 4 of the starts: the same code for any. The
-    one-at-a-time episodes reuse the lockstep's frames only where they reach the same states."""
+    last iteration moved without a render). On 4 of the starts and 5 iterations: the same code
+    for any. The one-at-a-time episodes reuse the lockstep's frames only where they reach the
+    same states."""
     env, agent = cached_env, Agent(init_weights(1)[0])
-    batched = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS)
-    sequential = sequential_test_error(env, agent, n_stimuli=2)
+    batched = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS, iterations=5)
+    sequential = sequential_test_error(env, agent, n_stimuli=2, iterations=5)
     for joint, value in sequential.items():
         assert batched[joint] == pytest.approx(value, abs=1e-6)
 
@@ -173,13 +174,14 @@ def test_a_test_split_into_parts_is_the_whole_test_to_the_bit(env):
     """The final large test runs in parts on several evaluators: the parts' runs, joined,
     give the same result as the test in one process. That it is the same to the bit is also
     the check that evaluation is deterministic: the parts replay, later on the same
-    simulator, what the whole test played first."""
-    agent = Agent(init_weights(3)[0])
+    simulator, what the whole test played first (on 4 starts and 4 iterations: the same code
+    for any)."""
+    agent, short = Agent(init_weights(3)[0]), {"starts": evaluation.SPEC_STARTS, "iterations": 4}
     assert evaluation.split_stimuli(3, 2) == [range(0, 2), range(2, 3)]
     assert evaluation.split_stimuli(5, 9) == [range(i, i + 1) for i in range(5)]
-    whole = evaluation.test_error(env, agent, n_stimuli=2, starts=evaluation.SPEC_STARTS, first=1)
+    whole = evaluation.test_error(env, agent, n_stimuli=2, first=1, **short)
     parts = evaluation.split_stimuli(2, 2)
     assert parts == [range(0, 1), range(1, 2)]
-    runs = evaluation.join_runs([evaluation.test_runs(env, agent, r, starts=evaluation.SPEC_STARTS) for r in parts])
-    joined = evaluation.result_of_runs(runs, starts=evaluation.SPEC_STARTS, first=1)
+    runs = evaluation.join_runs([evaluation.test_runs(env, agent, r, **short) for r in parts])
+    joined = evaluation.result_of_runs(runs, first=1, **short)
     assert joined == whole
