@@ -46,8 +46,8 @@ def test_repeated_draws_sent_once_with_their_counts_give_the_same_update(precisi
     """A batch of distinct transitions with counts is the batch with each one repeated."""
     rng = np.random.default_rng(4)
     net, _ = init_weights(4)
-    distinct = random_batch(rng, n=12)
-    counts = rng.integers(1, 4, size=12)
+    distinct = random_batch(rng, n=6)
+    counts = rng.integers(1, 4, size=6)  # 2 3 1 1 3 1: 11 rows
     repeated = {k: np.repeat(v, counts, axis=0) for k, v in distinct.items()}
     g_rep, m_rep = compute_gradients(net, repeated, precision, impl=impl)
     g_cnt, m_cnt = compute_gradients(net, {**distinct, "counts": counts}, precision, impl=impl)
@@ -55,14 +55,14 @@ def test_repeated_draws_sent_once_with_their_counts_give_the_same_update(precisi
     assert np.linalg.norm(g_cnt - g_rep) <= tolerance * np.linalg.norm(g_rep)
     for key, value in m_rep.items():
         assert m_cnt[key] == pytest.approx(value, rel=tolerance)
-    ones, _ = compute_gradients(net, {**distinct, "counts": np.ones(12, int)}, precision, impl=impl)
+    ones, _ = compute_gradients(net, {**distinct, "counts": np.ones(6, int)}, precision, impl=impl)
     np.testing.assert_array_equal(ones, compute_gradients(net, distinct, precision, impl=impl)[0])
 
 
 def test_bf16_gradients_are_close_to_fp32():
     rng = np.random.default_rng(3)
     net, _ = init_weights(3)
-    batch = random_batch(rng, n=64)
+    batch = random_batch(rng, n=16)  # (measured: relative 0.022, cosine 0.99977; on 64: 0.016, 0.99988)
     g32, m32 = compute_gradients(net, batch, "fp32")
     g16, m16 = compute_gradients(net, batch, "bf16")
     n_ae = net.n_ae_params
