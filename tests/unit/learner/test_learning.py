@@ -32,7 +32,7 @@ def trained(env):
     time. (Measured margins: losses at 0.19 / 0.17 of their start, the V's ends 1.26-1.42x
     its bottom, every step of it >= 0.91 % of the bottom, the rewards' signs 29 of 30; 75 of
     24 gave the same, with bf16 gradients too. 150 of 24 at 1e-3 gave 0.16 / 0.12, 1.22-1.45x
-    and 0.80 %, in three times the time; 80 of 48 at 1e-3 left a 0.1 % step.)"""
+    and 0.80 %, on three times the samples; 80 of 48 at 1e-3 left a 0.1 % step.)"""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     draws = []

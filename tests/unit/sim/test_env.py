@@ -61,7 +61,7 @@ def test_reset_distributions(env):
     assert distances.min() >= 0.5 and distances.max() <= 5.0
     assert speeds.min() >= 0 and speeds.max() <= 4.0
     # Uniform: each quarter of the range gets roughly a quarter of the 100 draws (25 +- 4.3; these
-    # draws: 15-32; the bound is 2.9 sd below, as 22 of 150 was).
+    # draws: 15-32; the bound is 3.0 sd below, 22 of 150 was 2.9).
     for values, lo, hi in [(distances, 0.5, 5.0), (speeds, 0.0, 4.0), (directions, 0, 2 * math.pi)]:
         counts = np.histogram(values, bins=4, range=(lo, hi))[0]
         assert counts.min() > 12, counts
