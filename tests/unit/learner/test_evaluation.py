@@ -122,16 +122,6 @@ def test_sets_are_json_and_shaped(env):
     json.dumps(beh)
 
 
-@pytest.fixture(scope="module")
-def cached_env(stimuli):
-    """The evaluators' simulator, frame cache included: a test's frames seen again are not
-    rendered again (a hit is the frame of the same state: test_evaluate checks a cached
-    protocol against an uncached one), so replaying a test costs its looks alone."""
-    e = BinocularHeadEnv(Config(), stimuli, frame_cache=evaluation.EVAL_FRAME_CACHE)
-    yield e
-    e.close()
-
-
 def test_a_large_tests_first_stimuli_are_the_periodic_test(cached_env):
     """The final periodic test is read off the large one's runs: it must be the test itself."""
     env = cached_env

@@ -5,28 +5,18 @@ import numpy as np
 import pytest
 import torch
 
-from aec_dist.config import Config
 from aec_dist.learner.agent import Agent, reward
 from aec_dist.learner.evaluation import controlled_error_set
 from aec_dist.learner.networks import init_weights
 from aec_dist.learner.optimiser import Adam
 from aec_dist.learner.update import compute_gradients
-from aec_dist.sim.env import BinocularHeadEnv
 
 ERRORS = (-6.0, -3.0, -1.0, 0.0, 1.0, 3.0, 6.0)
 N_STIMULI = 5
 
 
 @pytest.fixture(scope="module")
-def env(stimuli):
-    """Frames cached: the trained weights' controlled set sees the random weights' frames again."""
-    e = BinocularHeadEnv(Config(), stimuli, frame_cache=1_000)
-    yield e
-    e.close()
-
-
-@pytest.fixture(scope="module")
-def trained(env):
+def trained(cached_env):
     """Autoencoders trained for 75 updates of 16 at rate 3e-3 on 120 real renders whose
     errors are mostly small (as a calibrated head's would be): N(0, 1.5) on one joint at a
     time. (Measured margins: losses at 0.19 / 0.17 of their start, the V's ends 1.26-1.42x
@@ -42,11 +32,11 @@ def trained(env):
     magno: list = [None] * len(draws)
     for i in sorted(range(len(draws)), key=lambda i: draws[i][0]):  # each texture loaded once (62 loads: 4.4 -> 2.4 s)
         stimulus, joint, error = draws[i]
-        env.reset(options={"stimulus": stimulus, f"{joint}_error": error})
-        magno[i] = env.magno().copy()
+        cached_env.reset(options={"stimulus": stimulus, f"{joint}_error": error})
+        magno[i] = cached_env.magno().copy()
     magno = np.stack(magno)
     net, weights = init_weights(0)
-    random_set = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
+    random_set = controlled_error_set(cached_env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
     adam, flat, curve = Adam(net.sizes, net.n_ae_params, 3e-3, 3e-3), weights.flat.copy(), []
     zeros = np.zeros((16, 3))
     for _ in range(75):
@@ -74,9 +64,9 @@ def test_random_weights_reconstruction_is_flat(trained):
         assert (mean.max() - mean.min()) / mean.mean() < 0.08, (joint, mean)
 
 
-def test_trained_reconstruction_is_v_shaped(env, trained):
+def test_trained_reconstruction_is_v_shaped(cached_env, trained):
     net, _, _ = trained
-    result = controlled_error_set(env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)
+    result = controlled_error_set(cached_env, Agent(net), n_stimuli=N_STIMULI, errors=ERRORS)  # the random set's frames, cached
     for joint in ("pan", "tilt", "vergence"):
         mean = np.mean(result[joint]["recon"], axis=0)
         zero = ERRORS.index(0.0)
@@ -86,19 +76,19 @@ def test_trained_reconstruction_is_v_shaped(env, trained):
 
 
 @pytest.mark.parametrize("joint,pathway", [("vergence", "parvo"), ("pan", "magno"), ("tilt", "magno")])
-def test_new_reward_sign_follows_the_error(env, trained, joint, pathway):
+def test_new_reward_sign_follows_the_error(cached_env, trained, joint, pathway):
     """From error 3: action -2 (to 1) is rewarded, action +1 (to 4) is punished."""
     agent = Agent(trained[0])
     index = {"pan": 0, "tilt": 1, "vergence": 2}[joint]
     toward, away = [], []
     for k in range(N_STIMULI):
         for action, out in ((1, toward), (6, away)):  # ACTIONS[1] = -2, ACTIONS[6] = +1
-            env.reset(options={"stimulus": k, f"{joint}_error": 3.0})
-            before = agent.look(env.magno()).loss[pathway]
+            cached_env.reset(options={"stimulus": k, f"{joint}_error": 3.0})
+            before = agent.look(cached_env.magno()).loss[pathway]
             a = np.full(3, 4)
             a[index] = action
-            env.step(a)
-            assert env.errors()[joint] == pytest.approx(1.0 if action == 1 else 4.0)
-            out.append(reward("new", 600.0, before, agent.look(env.magno()).loss[pathway]))
+            cached_env.step(a)
+            assert cached_env.errors()[joint] == pytest.approx(1.0 if action == 1 else 4.0)
+            out.append(reward("new", 600.0, before, agent.look(cached_env.magno()).loss[pathway]))
     assert np.mean(toward) > 0 and np.mean(away) < 0, (toward, away)
     assert sum(r > 0 for r in toward) >= N_STIMULI - 1 and sum(r < 0 for r in away) >= N_STIMULI - 1
